@@ -1,0 +1,82 @@
+"""Fixed-shape geometry on one H x W pixel grid: shapes rasterized analytically, mask boundary,
+and uniform sampling of a pixel from a mask.
+
+Conventions (all kernels in `cloak_jax.augment`):
+- Coordinates are (row, col) in px; pixel (r, c) has its center at (r, c) (no +0.5). A shape
+  covers a pixel when the pixel's center lies in the closed shape.
+- The boundary of a mask M is the set of pixels of M with at least one 4-neighbour outside M.
+  Outside the image counts as inside M: the image border is where the camera's view ends, not
+  the silhouette's edge, so a gripper entering from the bottom edge has no boundary along that
+  edge, and capsules are anchored only on its visible contour (the same choice as cv2.erode's
+  default border). A full mask therefore has an empty boundary.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+
+def _pixel_centers(shape: tuple[int, int]) -> tuple[Float[Array, "h 1"], Float[Array, "1 w"]]:
+    h, w = shape
+    return jnp.arange(h, dtype=jnp.float32)[:, None], jnp.arange(w, dtype=jnp.float32)[None, :]
+
+
+def capsule_mask(
+    anchor: Float[Array, "2"],
+    tilt_deg: Float[Array, ""],
+    length: Float[Array, ""],
+    radius: Float[Array, ""],
+    shape: tuple[int, int],
+) -> Bool[Array, "h w"]:
+    """Pixels within `radius` px of the segment from `anchor` (row, col) of `length` px.
+
+    The segment starts at the anchor and points up the image (towards row 0), tilted by
+    `tilt_deg` from the vertical image axis; positive tilt leans its far end towards +col.
+    (The paper fixes the axis, not its sign; a wrist camera sees the gripper enter from the
+    bottom, so "up" grows the silhouette into the scene, like an extra finger.)
+    """
+    theta = jnp.deg2rad(tilt_deg)
+    d_row, d_col = -jnp.cos(theta), jnp.sin(theta)  # unit axis direction
+    rows, cols = _pixel_centers(shape)
+    p_row, p_col = rows - anchor[0], cols - anchor[1]
+    # Closest point of the segment: projection onto the unit axis, clamped to [0, length].
+    t = jnp.clip(p_row * d_row + p_col * d_col, 0.0, length)
+    dist2 = (p_row - t * d_row) ** 2 + (p_col - t * d_col) ** 2
+    return dist2 <= radius**2
+
+
+def disk_mask(
+    center: Float[Array, "2"], radius: Float[Array, ""], shape: tuple[int, int]
+) -> Bool[Array, "h w"]:
+    """Pixels within `radius` px of `center` (row, col)."""
+    rows, cols = _pixel_centers(shape)
+    return (rows - center[0]) ** 2 + (cols - center[1]) ** 2 <= radius**2
+
+
+def boundary(mask: Bool[Array, "h w"]) -> Bool[Array, "h w"]:
+    """Pixels of `mask` with a 4-neighbour outside it; outside the image counts as inside."""
+    padded = jnp.pad(mask, 1, constant_values=True)
+    interior = padded[:-2, 1:-1] & padded[2:, 1:-1] & padded[1:-1, :-2] & padded[1:-1, 2:]
+    return mask & ~interior
+
+
+def sample_pixels(
+    key: PRNGKeyArray, mask: Bool[Array, "h w"], n: int
+) -> tuple[Int[Array, "n 2"], Bool[Array, ""]]:
+    """`n` pixels drawn independently and uniformly from the pixels of `mask` (with replacement).
+
+    Returns (row, col) int32 of each draw and whether `mask` has any pixel; for an empty mask the
+    draws are (0, 0) and must be ignored. Fixed-shape: a running count over the flattened mask
+    and a binary search, one random integer per draw (no [n, H*W] Gumbel noise).
+    """
+    h, w = mask.shape
+    counts = jnp.cumsum(mask.reshape(-1).astype(jnp.int32))  # counts[i] = #mask pixels at <= i
+    total = counts[-1]
+    k = jax.random.randint(key, (n,), 0, jnp.maximum(total, 1))  # k ~ U{0, ..., total - 1}
+    # Flat index of the k-th (0-based) mask pixel: the first i with counts[i] > k.
+    idx = jnp.searchsorted(counts, k, side="right").astype(jnp.int32)
+    nonempty = total > 0
+    idx = jnp.where(nonempty, idx, 0)
+    return jnp.stack([idx // w, idx % w], axis=-1), nonempty
