@@ -13,9 +13,8 @@ Conventions (all kernels in `cloak_jax.augment`):
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, Int, UInt32
 
 
 def _pixel_centers(shape: tuple[int, int]) -> tuple[Float[Array, "h 1"], Float[Array, "1 w"]]:
@@ -62,19 +61,19 @@ def boundary(mask: Bool[Array, "h w"]) -> Bool[Array, "h w"]:
     return mask & ~interior
 
 
-def sample_pixels(
-    key: PRNGKeyArray, mask: Bool[Array, "h w"], n: int
-) -> tuple[Int[Array, "n 2"], Bool[Array, ""]]:
-    """`n` pixels drawn independently and uniformly from the pixels of `mask` (with replacement).
+def sample_pixels(words: UInt32[Array, "n"], mask: Bool[Array, "h w"]) -> tuple[Int[Array, "n 2"], Bool[Array, ""]]:
+    """n pixels drawn independently and uniformly from the pixels of `mask` (with replacement),
+    one random uint32 word each (e.g. from `jax.random.bits`).
 
     Returns (row, col) int32 of each draw and whether `mask` has any pixel; for an empty mask the
     draws are (0, 0) and must be ignored. Fixed-shape: a running count over the flattened mask
-    and a binary search, one random integer per draw (no [n, H*W] Gumbel noise).
+    and a binary search (no [n, H*W] Gumbel noise). The k-th pixel is word mod count, whose bias
+    (< count / 2**32, about 1e-5 at 224 x 224) is far below sampling noise.
     """
     h, w = mask.shape
     counts = jnp.cumsum(mask.reshape(-1).astype(jnp.int32))  # counts[i] = #mask pixels at <= i
     total = counts[-1]
-    k = jax.random.randint(key, (n,), 0, jnp.maximum(total, 1))  # k ~ U{0, ..., total - 1}
+    k = (words % jnp.maximum(total, 1).astype(jnp.uint32)).astype(jnp.int32)  # k ~ U{0, ..., total - 1}
     # Flat index of the k-th (0-based) mask pixel: the first i with counts[i] > k.
     idx = jnp.searchsorted(counts, k, side="right").astype(jnp.int32)
     nonempty = total > 0

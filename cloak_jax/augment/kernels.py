@@ -18,7 +18,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Num, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, Int, Num, PRNGKeyArray, UInt32
 
 from cloak_jax.augment import checks
 from cloak_jax.augment.config import AugmentConfig, AugmentParams
@@ -63,6 +63,35 @@ def _grown_mask(params, mask, target_mask):
     return grown if target_mask is None else grown | target_mask
 
 
+class _Words:
+    """Hands out consecutive slices of ONE `jax.random.bits` draw per example.
+
+    Every random number of an augmentation comes from this single draw rather than one
+    `jax.random` call per distribution: each threefry call adds ~0.5 s of XLA compile time on
+    CPU (ten of them made `sample_params` take 5 s to compile) and a separate kernel on GPU.
+    """
+
+    def __init__(self, key: PRNGKeyArray, n: int):
+        self._words, self._n, self._used = jax.random.bits(key, (n,), jnp.uint32), n, 0
+
+    def take(self, n: int) -> UInt32[Array, "n"]:
+        assert self._used + n <= self._n, "_Words: drew more words than reserved"
+        self._used += n
+        return self._words[self._used - n : self._used]
+
+    def uniform(self, n: int, lo: float, hi: float) -> Float[Array, "n"]:
+        """n floats ~ U[lo, hi], from the top 24 bits of each word (exact in float32)."""
+        u = (self.take(n) >> 8).astype(jnp.float32) * (2.0**-24)  # u ~ U[0, 1)
+        return lo + (hi - lo) * u
+
+    def integers(self, n: int, lo: int, hi: int) -> Int[Array, "n"]:
+        """n ints ~ U{lo, ..., hi} (word mod range; bias < range / 2**32)."""
+        return lo + (self.take(n) % jnp.uint32(hi - lo + 1)).astype(jnp.int32)
+
+    def check_all_used(self) -> None:
+        assert self._used == self._n, f"_Words: reserved {self._n} words, used {self._used}"
+
+
 def _sample(
     key: PRNGKeyArray,
     mask: Bool[Array, "h w"],
@@ -73,36 +102,31 @@ def _sample(
 ) -> AugmentParams:
     h, w = mask.shape
     scale = config.scale(h, w)  # reference px -> px of this image
-    k_roll_h, k_roll_w, k_caps, k_disks = jax.random.split(key, 4)
+    nc, nd = config.n_capsules[1], config.n_disks[1]  # fixed numbers of capsule / disk slots
+    words = _Words(key, 2 + (1 + 4 * nc) + (1 + 2 * nd))
 
     # Stage 1. dh ~ U{ceil(H/3), ..., floor(2H/3)}, dw likewise with W (integers).
     (dh_lo, dh_hi), (dw_lo, dw_hi) = config.roll_bounds(h), config.roll_bounds(w)
-    roll = jnp.stack(
-        [
-            jax.random.randint(k_roll_h, (), dh_lo, dh_hi + 1),
-            jax.random.randint(k_roll_w, (), dw_lo, dw_hi + 1),
-        ]
-    )
+    roll = jnp.concatenate([words.integers(1, dh_lo, dh_hi), words.integers(1, dw_lo, dw_hi)])
 
     # Stage 2. nc slots; slot i is active when i < N+ and M has a boundary.
-    nc = config.n_capsules[1]
-    k_n, k_anchor, k_r, k_len, k_tilt = jax.random.split(k_caps, 5)
-    n_caps = jax.random.randint(k_n, (), config.n_capsules[0], nc + 1)  # N+ ~ U{1, 2}
-    anchor, has_boundary = sample_pixels(k_anchor, boundary(mask), nc)  # p_i ~ U(boundary of M)
+    n_caps = words.integers(1, *config.n_capsules)[0]  # N+ ~ U{1, 2}
+    anchor, has_boundary = sample_pixels(words.take(nc), boundary(mask))  # p_i ~ U(boundary of M)
     r_lo, r_hi = config.capsule_radius_px
-    radius = jax.random.uniform(k_r, (nc,), minval=r_lo * scale, maxval=r_hi * scale)  # r ~ U[12, 16] px
+    radius = words.uniform(nc, r_lo * scale, r_hi * scale)  # r ~ U[12, 16] px
     l_lo, l_hi = config.capsule_length_px
-    length = jax.random.uniform(k_len, (nc,), minval=l_lo * scale, maxval=l_hi * scale)  # L ~ U[32, 64] px
-    t_lo, t_hi = config.capsule_tilt_deg
-    tilt = jax.random.uniform(k_tilt, (nc,), minval=t_lo, maxval=t_hi)  # theta ~ U[-30, 30] deg
+    length = words.uniform(nc, l_lo * scale, l_hi * scale)  # L ~ U[32, 64] px
+    tilt = words.uniform(nc, *config.capsule_tilt_deg)  # theta ~ U[-30, 30] deg
     if not use_capsules:  # Overlap baseline: the target mask replaces the capsules
         n_caps = jnp.zeros((), n_caps.dtype)
     capsule_active = (jnp.arange(nc) < n_caps) & has_boundary
 
     # Stage 3. nd slots; centers drawn from M', which depends on the capsules just drawn.
-    nd = config.n_disks[1]
-    k_n, k_center, k_r = jax.random.split(k_disks, 3)
-    n_disks = jax.random.randint(k_n, (), config.n_disks[0], nd + 1)  # N- ~ U{1, 2}
+    n_disks = words.integers(1, *config.n_disks)[0]  # N- ~ U{1, 2}
+    center_words = words.take(nd)
+    rho_lo, rho_hi = config.disk_radius_px
+    rho = words.uniform(nd, rho_lo * scale, rho_hi * scale)  # rho ~ U[8, 16] px
+    words.check_all_used()
     params = AugmentParams(
         roll=roll,
         n_capsules=n_caps,
@@ -114,17 +138,11 @@ def _sample(
         n_disks=n_disks,
         disk_active=jnp.zeros((nd,), bool),
         disk_center=jnp.zeros((nd, 2), jnp.int32),
-        disk_radius=jnp.zeros((nd,), jnp.float32),
-    )
-    grown = _grown_mask(params, mask, target_mask)
-    center, grown_nonempty = sample_pixels(k_center, grown, nd)  # c_j ~ U(M')
-    rho_lo, rho_hi = config.disk_radius_px
-    rho = jax.random.uniform(k_r, (nd,), minval=rho_lo * scale, maxval=rho_hi * scale)  # rho ~ U[8, 16] px
-    return dataclasses.replace(
-        params,
-        disk_active=(jnp.arange(nd) < n_disks) & grown_nonempty,
-        disk_center=center,
         disk_radius=rho,
+    )
+    center, grown_nonempty = sample_pixels(center_words, _grown_mask(params, mask, target_mask))  # c_j ~ U(M')
+    return dataclasses.replace(
+        params, disk_active=(jnp.arange(nd) < n_disks) & grown_nonempty, disk_center=center
     )
 
 
