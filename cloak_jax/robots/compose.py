@@ -190,6 +190,9 @@ def compose(desc: EmbodimentDesc) -> mujoco.MjSpec:
         g.contype = 0
         g.conaffinity = 0
 
+    # Sites are bookkeeping, never drawn (some wheels ship visible marker sites).
+    for site in spec.sites:
+        site.group = 4
     for side, tip in zip(("left", "right"), desc.tips):
         body = spec.body(tip.body)
         if body is None:

@@ -24,6 +24,7 @@ class ArmDesc:
     builder: str  # "panda_rtb" (rtb-data Panda) or "i2rt" (I2RT arm + gripper, composed by i2rt)
     joints: tuple[str, ...]  # arm joint names, in the order the policy uses
     flange_body: str  # end-effector frame: the body the wrist camera is rigid on
+    home: tuple[float, ...] = ()  # rad; a default arm pose (else the centre of the joint ranges)
     model: str = ""  # i2rt only: arm family, e.g. "yam"
     gripper_model: str = ""  # i2rt only: gripper type, e.g. "linear_4310"
 
@@ -128,6 +129,9 @@ def parse(path: str | os.PathLike) -> EmbodimentDesc:
     if arm["builder"] not in ARM_BUILDERS:
         raise ValueError(f"{where} [arm]: builder must be one of {ARM_BUILDERS}, got {arm['builder']!r}")
     arm["joints"] = tuple(arm["joints"])
+    arm["home"] = tuple(float(v) for v in arm.get("home", ()))
+    if arm["home"] and len(arm["home"]) != len(arm["joints"]):
+        raise ValueError(f"{where} [arm]: home has {len(arm['home'])} values for {len(arm['joints'])} joints")
     arm = ArmDesc(**arm)
 
     ee = _fields(EndEffectorDesc, raw["end_effector"], f"{where} [end_effector]")

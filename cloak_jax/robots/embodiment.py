@@ -164,7 +164,9 @@ class Embodiment:
         return q
 
     def arm_home(self) -> np.ndarray:
-        """A mid-range arm configuration (the centre of every joint's range)."""
+        """The description's home pose [na] (rad), else the centre of every joint's range."""
+        if self.desc.arm.home:
+            return np.asarray(self.desc.arm.home, dtype=np.float64)
         return self.arm_range.mean(axis=1)
 
     def random_arm_q(self, rng: np.random.Generator, n: int, margin: float = 0.0) -> np.ndarray:

@@ -1,0 +1,127 @@
+"""MJX kinematics against MuJoCo's own mj_kinematics and an independent URDF FK."""
+
+import importlib.util
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from cloak_jax import kinematics, robots
+
+N_CONFIGS = 1000
+POS_TOL = 1e-5  # m
+ROT_TOL = 1e-5  # rad (float32 kernels; measured max ~1.3e-6)
+
+
+def _rot_angle(Ra, Rb):
+    """Geodesic angle between rotation stacks, stable for small angles."""
+    return 2 * np.arcsin(np.clip(np.linalg.norm(Ra - Rb, axis=(-2, -1)) / (2 * np.sqrt(2)), 0, 1))
+
+
+@pytest.mark.parametrize("name", ["franka_robotiq", "franka_hand", "franka_umi", "yam"])
+def test_mjx_fk_matches_mj_kinematics(name):
+    if name == "yam" and importlib.util.find_spec("i2rt") is None:
+        pytest.skip("yam needs the optional extra: pip install -e '.[yam]'")
+    e = robots.load(name)
+    rng = np.random.default_rng(0)
+    q = np.asarray(e.qpos(e.random_arm_q(rng, N_CONFIGS), rng.uniform(0, 1, N_CONFIGS)), dtype=np.float64)
+    P = jax.tree.map(np.asarray, kinematics.forward(e, q))
+    m, d = e.mj_model, mujoco.MjData(e.mj_model)
+    pos_err = rot_err = 0.0
+    for i in range(N_CONFIGS):
+        d.qpos[:] = q[i]
+        mujoco.mj_kinematics(m, d)
+        for mine, ref in [(P.xpos[i], d.xpos), (P.geom_xpos[i], d.geom_xpos), (P.site_xpos[i], d.site_xpos)]:
+            pos_err = max(pos_err, np.abs(mine - ref).max())
+        for mine, ref in [(P.xmat[i], d.xmat), (P.geom_xmat[i], d.geom_xmat), (P.site_xmat[i], d.site_xmat)]:
+            rot_err = max(rot_err, _rot_angle(mine.astype(np.float64), ref.reshape(-1, 3, 3)).max())
+    assert pos_err < POS_TOL, pos_err
+    assert rot_err < ROT_TOL, rot_err
+
+
+def test_site_poses_shapes_and_batch_consistency():
+    e = robots.load("franka_robotiq")
+    rng = np.random.default_rng(1)
+    q = np.asarray(e.qpos(e.random_arm_q(rng, 6).reshape(2, 3, 7), rng.uniform(0, 1, (2, 3))))
+    pos, rot = kinematics.site_poses(e, q, e.tip_sites)
+    assert pos.shape == (2, 3, 2, 3) and rot.shape == (2, 3, 2, 3, 3)
+    p1, r1 = kinematics.site_poses(e, q[1, 2], e.tip_sites)
+    assert p1.shape == (2, 3)
+    np.testing.assert_allclose(np.asarray(pos[1, 2]), np.asarray(p1), atol=1e-6)
+    assert np.all(np.isfinite(np.asarray(pos)))
+
+
+def test_camera_pose_is_ee_times_T_ee_cam():
+    e = robots.load("franka_robotiq")
+    q = np.asarray(e.qpos(e.arm_home(), 0.3), dtype=np.float64)
+    T = np.asarray(kinematics.camera_pose(e, q))
+    m, d = e.mj_model, mujoco.MjData(e.mj_model)
+    d.qpos[:] = q
+    mujoco.mj_forward(m, d)
+    cam = m.camera("wrist").id
+    np.testing.assert_allclose(T[:3, 3], d.cam_xpos[cam], atol=1e-5)
+    # MuJoCo's camera looks along -z with y up: its frame is ours with y and z flipped.
+    np.testing.assert_allclose(T[:3, :3] @ np.diag([1, -1, -1]), d.cam_xmat[cam].reshape(3, 3), atol=1e-5)
+    # batched T_ee_cam broadcasts
+    Ts = np.stack([e.wrist_camera.T_ee_cam] * 4)
+    assert kinematics.camera_pose(e, q, Ts).shape == (4, 4, 4)
+
+
+def test_pure_kernel_jits_and_vmaps_with_model_as_argument():
+    e = robots.load("franka_umi")
+    f = jax.jit(jax.vmap(lambda m, q: kinematics.fk(m, q).site_xpos, in_axes=(None, 0)))
+    q = jnp.asarray(e.qpos(np.stack([e.arm_home()] * 3), jnp.array([0.0, 0.5, 1.0])))
+    out = f(e.mjx_model, q)
+    assert out.shape == (3, e.mj_model.nsite, 3)
+
+
+def test_robotiq_tips_match_pytorch_kinematics_on_its_urdf():
+    pk = pytest.importorskip("pytorch_kinematics", reason="dev extra: pip install -e '.[dev]'")
+    import torch
+
+    from cloak_jax.robots.assets import asset_path
+
+    e = robots.load("franka_robotiq")
+    desc = e.desc.end_effector
+    urdf = asset_path(desc.package, desc.path, e.name)
+    # The airo URDF carries Drake collision-filter tags with an undeclared namespace; drop them.
+    text = "\n".join(line for line in urdf.read_text().splitlines() if "drake:" not in line)
+    chain = pk.build_chain_from_urdf(text.encode()).to(dtype=torch.float64)
+    gs = np.linspace(0, 1, 17)
+    q = np.asarray(e.qpos(np.stack([e.arm_home()] * len(gs)), gs), dtype=np.float64)
+    # ours: tips in the Robotiq's base_link frame
+    tip_pos, _ = kinematics.site_poses(e, q, e.tip_sites)
+    base_pos, base_rot = kinematics.body_poses(e, q, ["robotiq/base_link"])
+    ours = np.einsum("bji,bnj->bni", np.asarray(base_rot[:, 0], np.float64),
+                     np.asarray(tip_pos, np.float64) - np.asarray(base_pos, np.float64))
+    # reference: pytorch-kinematics on the same URDF, joints from our qpos (names without prefix)
+    m = e.mj_model
+    th = {}
+    for jn in chain.get_joint_parameter_names():
+        th[jn] = torch.tensor(q[:, m.joint("robotiq/" + jn).qposadr[0]], dtype=torch.float64)
+    fk = chain.forward_kinematics(th)
+    ref = []
+    for site in e.tip_sites:
+        s = m.site(site)
+        link = m.body(m.site_bodyid[s.id]).name.removeprefix("robotiq/")
+        offset = torch.tensor(np.r_[m.site_pos[s.id], 1.0], dtype=torch.float64)
+        ref.append((fk[link].get_matrix() @ offset)[:, :3].numpy())
+    ref = np.stack(ref, axis=1)
+    np.testing.assert_allclose(ours, ref, atol=1e-4)
+
+
+def test_bad_qpos_errors():
+    e = robots.load("franka_robotiq")
+    with pytest.raises(ValueError, match="nq = 13"):
+        kinematics.site_poses(e, np.zeros(12), e.tip_sites)
+    q = np.zeros(13)
+    q[3] = np.nan
+    with pytest.raises(ValueError, match="NaN or inf"):
+        kinematics.forward(e, q)
+    q[3] = np.inf
+    with pytest.raises(ValueError, match="NaN or inf"):
+        kinematics.camera_pose(e, q)
+    with pytest.raises(ValueError, match="no site named"):
+        kinematics.site_poses(e, np.zeros(13), ["nope"])
