@@ -153,6 +153,20 @@ def test_anchors_on_boundary_and_capsules_touch_mask(gripper, gripper_params):
             assert caps[tuple(p.capsule_anchor[k, i])] and (caps & mask).any()
 
 
+def test_sample_pixels_is_kth_pixel():
+    # Word k (mod count) picks the k-th mask pixel in row-major order: words 0..count-1 give
+    # every pixel exactly once, so the draw is exactly uniform for uniform words.
+    mask = np.random.default_rng(0).random((9, 13)) < 0.3
+    mask[0, 0] = mask[-1, -1] = True
+    n = int(mask.sum())
+    words = jnp.arange(2 * n, dtype=jnp.uint32)
+    rc, nonempty = jax.jit(A.sample_pixels)(words, jnp.asarray(mask))
+    assert bool(nonempty)
+    np.testing.assert_array_equal(np.asarray(rc), np.concatenate([np.argwhere(mask)] * 2))
+    rc, nonempty = jax.jit(A.sample_pixels)(words, jnp.zeros((9, 13), bool))
+    assert not bool(nonempty) and not np.asarray(rc).any()
+
+
 def test_anchors_uniform_on_boundary():
     # A 20 x 40 rectangle: boundary = 2 * 40 + 2 * 18 = 116 pixels, 40 of them on the top row.
     mask = rect_mask((H, W), (30, 50, 20, 60))

@@ -66,16 +66,22 @@ def sample_pixels(words: UInt32[Array, "n"], mask: Bool[Array, "h w"]) -> tuple[
     one random uint32 word each (e.g. from `jax.random.bits`).
 
     Returns (row, col) int32 of each draw and whether `mask` has any pixel; for an empty mask the
-    draws are (0, 0) and must be ignored. Fixed-shape: a running count over the flattened mask
-    and a binary search (no [n, H*W] Gumbel noise). The k-th pixel is word mod count, whose bias
-    (< count / 2**32, about 1e-5 at 224 x 224) is far below sampling noise.
+    draws are (0, 0) and must be ignored. Draw k ~ U{0, ..., count - 1} (word mod count; bias
+    < count / 2**32, about 1e-5 at 224 x 224) and return the k-th mask pixel in row-major order,
+    found in two small steps: its row from the running count of mask pixels per row [H], then
+    its column from the running count along that row [W]. Fixed-shape and loop-free: no
+    [H * W] running count, no [n, H * W] Gumbel noise.
     """
     h, w = mask.shape
-    counts = jnp.cumsum(mask.reshape(-1).astype(jnp.int32))  # counts[i] = #mask pixels at <= i
-    total = counts[-1]
+    row_counts = jnp.sum(mask, axis=1, dtype=jnp.int32)  # [h]
+    row_cum = jnp.cumsum(row_counts)  # row_cum[r] = #mask pixels in rows <= r
+    total = row_cum[-1]
     k = (words % jnp.maximum(total, 1).astype(jnp.uint32)).astype(jnp.int32)  # k ~ U{0, ..., total - 1}
-    # Flat index of the k-th (0-based) mask pixel: the first i with counts[i] > k.
-    idx = jnp.searchsorted(counts, k, side="right").astype(jnp.int32)
+    # The first index whose running count exceeds k = the number of running counts <= k.
+    row = jnp.minimum(jnp.sum(row_cum[None, :] <= k[:, None], axis=1), h - 1)  # [n]
+    k_in_row = k - (row_cum[row] - row_counts[row])  # rank of the pixel within its row
+    col_cum = jnp.cumsum(mask[row].astype(jnp.int32), axis=1)  # [n, w]
+    col = jnp.minimum(jnp.sum(col_cum <= k_in_row[:, None], axis=1), w - 1)  # [n]
     nonempty = total > 0
-    idx = jnp.where(nonempty, idx, 0)
-    return jnp.stack([idx // w, idx % w], axis=-1), nonempty
+    rc = jnp.stack([row, col], axis=-1).astype(jnp.int32)
+    return jnp.where(nonempty, rc, 0), nonempty
