@@ -379,7 +379,9 @@ def test_target_mask_interpolates_keyframes():
     f = jax.jit(A.target_mask)
     np.testing.assert_array_equal(np.asarray(f(sdfs, 0.0)), open_)  # 0 = open
     np.testing.assert_array_equal(np.asarray(f(sdfs, 1.0)), closed)
-    np.testing.assert_array_equal(np.asarray(f(sdfs, 1.5)), closed)  # clipped
+    np.testing.assert_array_equal(np.asarray(f(sdfs, 1.5)), closed)  # clipped under jit
+    with pytest.raises(ValueError, match="0 = open"):
+        A.target_mask(sdfs, 1.5)  # a concrete value outside [0, 1] is a units bug
     # Continuous morph: small steps in g change few pixels (no jump anywhere), and the
     # midpoint lies between the two (not their union).
     gs = np.linspace(0, 1, 41)

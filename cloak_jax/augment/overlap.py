@@ -75,11 +75,15 @@ def mask_sdfs(keyframe_masks: np.ndarray) -> np.ndarray:
 def target_mask(sdfs: Float[Array, "k h w"], gripper: Float[Array, ""]) -> Bool[Array, "h w"]:
     """Target mask T(g) at gripper state g in [0, 1] (0 = open), from keyframe SDFs [K, H, W].
 
-    g is clipped to [0, 1]. Piecewise-linear SDF blend between the two bracketing keyframes,
+    A concrete g outside [0, 1] is an error; a traced g (under jit) is clipped. Piecewise-linear SDF blend between the two bracketing keyframes,
     thresholded at 0 (module docstring).
     """
     if sdfs.ndim != 3 or sdfs.shape[0] < 2:
         raise ValueError(f"sdfs must be [K, H, W] with K >= 2 (from mask_sdfs), got {sdfs.shape}")
+    if not isinstance(gripper, jax.core.Tracer):  # a concrete value can be checked on the host
+        g = np.asarray(gripper)
+        if not (np.isfinite(g).all() and ((g >= 0) & (g <= 1)).all()):
+            raise ValueError(f"gripper must be in [0, 1] (0 = open, 1 = closed), got {g}")
     k = sdfs.shape[0]
     x = jnp.clip(jnp.asarray(gripper, jnp.float32), 0.0, 1.0) * (k - 1)
     i = jnp.minimum(jnp.floor(x).astype(jnp.int32), k - 2)  # bracketing keyframes i, i + 1
