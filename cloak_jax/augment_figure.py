@@ -91,7 +91,7 @@ def _tile(image: np.ndarray, mask_aug: np.ndarray, mask_src: np.ndarray, patches
     tile = cv2.resize(image, (w * _UPSCALE, h * _UPSCALE), interpolation=cv2.INTER_NEAREST)
     grid = patches.reshape(h // p, w // p)
     tint = np.kron(grid, np.ones((p * _UPSCALE, p * _UPSCALE), bool))
-    tile[tint] = (0.55 * tile[tint] + 0.45 * np.array(_BLUE)).astype(np.uint8)
+    tile[tint] = (0.65 * tile[tint] + 0.35 * np.array(_BLUE)).astype(np.uint8)
     for k in range(1, h // p):
         tile[k * p * _UPSCALE, :] = _GRID
     for k in range(1, w // p):
@@ -130,7 +130,7 @@ def render_augment_grid(
         title = f"sample {i}: {patches_aug[i].sum()} / {patches_aug[i].size} patches masked"
         tiles.append((_tile(imgs_aug[i], masks_aug[i], masks[src[i]], patches_aug[i], patch_size), title))
     n_rows = -(-len(tiles) // n_cols)
-    fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.2 * n_cols, 3.4 * n_rows), squeeze=False)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.2 * n_cols, 3.6 * n_rows), squeeze=False)
     for ax in axes.flat:
         ax.axis("off")
     for ax, (tile, title) in zip(axes.flat, tiles):
