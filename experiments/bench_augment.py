@@ -11,8 +11,9 @@ back to back and synchronised with block_until_ready at the end (steady-state th
 `--breakdown` also times sampling alone and augmentation without the patch mask.
 
 Runs unchanged on CPU and GPU (jax picks the default backend; JAX_PLATFORMS=cpu forces CPU).
-Goal (issue 4): >= 50,000 images/s on one H100 at batch 256. Runtime: ~20 s on the 2-core CPU
-machine with the defaults, a few seconds on a GPU.
+Goal (issue 4): >= 50,000 images/s on one H100 at batch 256. Expected on the project's 2-core
+CPU machine (shared with other jobs, load ~4): 4,000-5,700 images/s, compile ~1.3 s, ~7 s
+wall time with the defaults (~20 s with --breakdown); a few seconds on a GPU.
 """
 
 from __future__ import annotations
