@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 
+import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
@@ -178,7 +179,7 @@ def load_openpi_params(model: nnx.Module, params: Mapping, strict: bool = True) 
             report.extra.append(path)
             continue
         target = ours[OPENPI_TO_OURS[path]]
-        want = tuple(target.value.shape)
+        want = tuple(target.get_value().shape)
         assert want == expected[path], (path, want, expected[path])  # our layout == openpi's
         if tuple(arr.shape) != want:
             report.mismatched.append((path, tuple(arr.shape), want))
@@ -188,7 +189,7 @@ def load_openpi_params(model: nnx.Module, params: Mapping, strict: bool = True) 
     if strict and not report.ok:
         raise ValueError("openpi params do not match this model config:\n" + str(report))
     for path, arr in updates.items():
-        ours[path].value = np.asarray(arr, np.float32)
+        ours[path].set_value(jnp.asarray(arr, jnp.float32))
     return report
 
 

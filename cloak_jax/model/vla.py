@@ -222,7 +222,7 @@ def param_counts(model_or_state) -> dict[str, int]:
     state = nnx.state(model_or_state, nnx.Param) if isinstance(model_or_state, nnx.Module) else model_or_state
     counts: dict[str, int] = {}
     for path, leaf in nnx.to_flat_state(state):
-        size = math.prod(getattr(leaf, "value", leaf).shape)
+        size = math.prod((leaf.get_value() if isinstance(leaf, nnx.Variable) else leaf).shape)
         top = path[0] if path[0] != "llm" else f"llm/{_expert_of(path)}"
         counts[top] = counts.get(top, 0) + size
     counts["total"] = sum(counts.values())
