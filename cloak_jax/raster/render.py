@@ -1,0 +1,240 @@
+"""Embodiment masks (paper eq. 1): pose the end-effector geoms, view them from the wrist camera.
+
+The camera is rigid on the body `wrist_camera.body`, so only the pose of each mask geom *in that
+body's frame* matters: it depends on the gripper joints alone, never on the arm. We run MJX
+kinematics on the full qpos and take relative poses T_body_geom = T_world_body^-1 T_world_geom
+(the arm cancels), then T_cam_geom = T_ee_cam^-1 T_body_geom, and rasterize (`kernel.py`).
+
+Host wrapper + jitted core: `MaskRenderer` resolves names, prepares meshes once (`mesh.py`) and
+validates inputs in numpy; `_render_batch` is the jitted core, the one place that vmaps the
+single-image kernel `_render_one`.
+
+Batching convention: qpos [*b, nq]; T_ee_cam [*b, 4, 4] or [4, 4] (one camera for all states);
+K [*b, 3, 3] or [3, 3]. Output bool [*b, height, width].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from jaxtyping import Array, Bool, Float
+from mujoco import mjx
+
+from cloak_jax.raster import kernel, mesh
+
+PAINTS = ("compare", "scatter")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Geometry:
+    """Device arrays of `mesh.Pieces` (a pytree; see mesh.py for the axis legend)."""
+
+    verts: jax.Array  # [v, 3] geom-frame vertices, m
+    vert_geom: jax.Array  # [v] index into geom_ids
+    faces: jax.Array  # [p, f, 3]
+    valid: jax.Array  # [p, f]
+    geom_ids: jax.Array  # [g] MuJoCo geom ids
+    static_poses: tuple | None  # (R_wb, p_wb, R_wg, p_wg) for models without dofs, else None
+
+
+jax.tree_util.register_dataclass(
+    _Geometry, data_fields=["verts", "vert_geom", "faces", "valid", "geom_ids", "static_poses"],
+    meta_fields=[])
+
+
+def _render_one(geo: _Geometry, mjx_model, qpos, T_ee_cam, K, znear, *, body_id: int,
+                height: int, width: int, dilate_px: int, paint: str,
+                cull_back: bool) -> Bool[Array, "h w"]:
+    """Mask of one state for one camera. qpos [nq]; T_ee_cam [4, 4]; K [3, 3]."""
+    if mjx_model is None:  # no degrees of freedom: the poses were computed once on the host
+        R_wb, p_wb, R_wg, p_wg = geo.static_poses
+    else:
+        d = mjx.kinematics(mjx_model, mjx.make_data(mjx_model).replace(qpos=qpos))
+        R_wb, p_wb = d.xmat[body_id], d.xpos[body_id]
+        R_wg, p_wg = d.geom_xmat[geo.geom_ids], d.geom_xpos[geo.geom_ids]  # [g, 3, 3], [g, 3]
+    # T_cam_geom = T_ee_cam^-1 T_world_body^-1 T_world_geom, with ee = the camera's body.
+    R_ec, p_ec = T_ee_cam[:3, :3], T_ee_cam[:3, 3]
+    R_cw = R_ec.T @ R_wb.T  # world -> camera rotation
+    R_cg = jnp.einsum("ij,gjk->gik", R_cw, R_wg)
+    p_cg = (p_wg - p_wb) @ R_wb @ R_ec - p_ec @ R_ec  # = R_ec^T (R_wb^T (p_wg - p_wb) - p_ec)
+    v_cam = jnp.einsum("vij,vj->vi", R_cg[geo.vert_geom], geo.verts) + p_cg[geo.vert_geom]
+    tris = v_cam[geo.faces]  # [p, f, 3 vertices, 3 xyz]
+    lo, hi = kernel.piece_row_spans(tris, geo.valid, K, height, width, znear, cull_back)
+    m = (kernel.paint_compare if paint == "compare" else kernel.paint_scatter)(lo, hi, width)
+    return kernel.dilate(m, dilate_px)
+
+
+@functools.partial(jax.jit, static_argnames=(
+    "body_id", "height", "width", "dilate_px", "paint", "cull_back", "cam_batched", "K_batched"))
+def _render_batch(geo, mjx_model, qpos, T_ee_cam, K, znear, *, body_id, height, width,
+                  dilate_px, paint, cull_back, cam_batched, K_batched):
+    """Jitted core: qpos [n, nq], T_ee_cam [n|-, 4, 4], K [n|-, 3, 3] -> bool [n, h, w]."""
+    one = functools.partial(_render_one, body_id=body_id, height=height, width=width,
+                            dilate_px=dilate_px, paint=paint, cull_back=cull_back)
+    in_axes = (None, None, 0, 0 if cam_batched else None, 0 if K_batched else None, None)
+    return jax.vmap(one, in_axes=in_axes)(geo, mjx_model, qpos, T_ee_cam, K, znear)
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def check_intrinsics(K: np.ndarray, height: int, width: int) -> None:
+    """Raise ValueError unless K is a plausible pinhole matrix *for this image size*.
+
+    Rule: finite, K[2] = [0, 0, 1], K[1, 0] = 0, fx, fy > 0, and the principal point in the middle
+    half of the image (W/4 <= cx <= 3W/4, H/4 <= cy <= 3H/4). A K made for another resolution
+    (e.g. DROID's 1280 x 720 factory values used at 320 x 180, or H and W swapped) fails it.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape[-2:] != (3, 3):
+        raise ValueError(f"K must be [..., 3, 3], got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise ValueError("K has non-finite entries")
+    if not (np.allclose(K[..., 2, :], [0, 0, 1]) and np.allclose(K[..., 1, 0], 0)):
+        raise ValueError("K must be upper triangular with last row [0, 0, 1]")
+    fx, fy, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]
+    if np.any(fx <= 0) or np.any(fy <= 0):
+        raise ValueError("K must have positive focal lengths")
+    bad_x = (cx < width / 4) | (cx > 3 * width / 4)
+    bad_y = (cy < height / 4) | (cy > 3 * height / 4)
+    if np.any(bad_x | bad_y):
+        raise ValueError(
+            f"K does not match a {height} x {width} (H x W) image: principal point "
+            f"(cx, cy) = ({np.ravel(cx)[0]:.1f}, {np.ravel(cy)[0]:.1f}) lies outside the middle "
+            "half of the image; K is probably for another resolution (rescale it) or H and W "
+            "are swapped")
+
+
+def check_rigid(T: np.ndarray, name: str = "T_ee_cam", atol: float = 1e-4) -> None:
+    """Raise ValueError unless T is [..., 4, 4] with a rotation block and last row [0, 0, 0, 1]."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape[-2:] != (4, 4):
+        raise ValueError(f"{name} must be [..., 4, 4], got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{name} has non-finite entries")
+    R = T[..., :3, :3]
+    RtR = np.einsum("...ji,...jk->...ik", R, R)
+    if not np.allclose(T[..., 3, :], [0, 0, 0, 1], atol=atol):
+        raise ValueError(f"{name} is not a rigid transform: last row must be [0, 0, 0, 1]")
+    if not np.allclose(RtR, np.eye(3), atol=atol) or np.any(np.linalg.det(R) < 0):
+        raise ValueError(f"{name} is not a rigid transform: its 3x3 block is not a rotation "
+                         f"(max |R^T R - I| = {np.abs(RtR - np.eye(3)).max():.2e}, "
+                         f"det = {np.ravel(np.linalg.det(R))[0]:.3f})")
+
+
+class MaskRenderer:
+    """Masks of a fixed set of geoms seen from a camera rigid on `body`.
+
+    mj_model: the compiled model. geom_ids: geoms whose union is the mask. body: name or id of
+    the body the camera is rigid on. mode: "convex" (hull pieces, fast, conservative within `tol`
+    m) or "exact" (every triangle). paint: "compare" or "scatter" (see kernel.py); default: compare
+    for few pieces, scatter for many. znear: near clip plane in m (default: MuJoCo's
+    `vis.map.znear * stat.extent`, so that we clip where MuJoCo's renderer clips). cull_back:
+    skip back-facing triangles like MuJoCo's renderer (see kernel.py).
+    """
+
+    def __init__(self, mj_model: mujoco.MjModel, geom_ids, body, *, mode: str = "convex",
+                 tol: float = 2e-4, paint: str | None = None, znear: float | None = None,
+                 cull_back: bool = True, mjx_model: Any = None):
+        self.mj_model = mj_model
+        self.body_id = int(mj_model.body(body).id) if isinstance(body, str) else int(body)
+        self.pieces = mesh.prepare(mj_model, geom_ids, mode=mode, tol=tol)
+        self.mode = mode
+        n_pieces = self.pieces.faces.shape[0]
+        self.paint = paint or ("compare" if n_pieces <= 256 else "scatter")
+        if self.paint not in PAINTS:
+            raise ValueError(f"paint must be one of {PAINTS}, got {paint!r}")
+        self.znear = float(mj_model.vis.map.znear * mj_model.stat.extent if znear is None
+                           else znear)
+        self.cull_back = bool(cull_back)
+        p = self.pieces
+        static_poses = None
+        if mj_model.nv == 0:  # MJX cannot scan a model without dofs; nothing moves anyway
+            d = mujoco.MjData(mj_model)
+            mujoco.mj_kinematics(mj_model, d)
+            static_poses = tuple(jnp.asarray(x, jnp.float32) for x in (
+                d.xmat[self.body_id].reshape(3, 3), d.xpos[self.body_id],
+                d.geom_xmat[p.geom_ids].reshape(-1, 3, 3), d.geom_xpos[p.geom_ids]))
+            self.mjx_model = None
+        else:
+            self.mjx_model = mjx.put_model(mj_model) if mjx_model is None else mjx_model
+        self.geometry = _Geometry(
+            verts=jnp.asarray(p.verts), vert_geom=jnp.asarray(p.vert_geom),
+            faces=jnp.asarray(p.faces), valid=jnp.asarray(p.valid),
+            geom_ids=jnp.asarray(p.geom_ids, dtype=jnp.int32), static_poses=static_poses)
+
+    def __call__(self, qpos: Float[Array, "*b nq"], T_ee_cam: Float[Array, "*b 4 4"],
+                 K: Float[Array, "*b 3 3"], height: int, width: int,
+                 dilate_px: int = 0) -> Bool[Array, "*b height width"]:
+        height, width, dilate_px = int(height), int(width), int(dilate_px)
+        if height <= 0 or width <= 0:
+            raise ValueError(f"image size must be positive, got {height} x {width}")
+        if dilate_px < 0:
+            raise ValueError(f"dilate_px must be >= 0, got {dilate_px}")
+        qpos, T_ee_cam, K = jnp.asarray(qpos), jnp.asarray(T_ee_cam), jnp.asarray(K)
+        nq = self.mj_model.nq
+        if qpos.ndim < 1 or qpos.shape[-1] != nq:
+            raise ValueError(f"qpos must be [..., {nq}] (nq of this model), got {qpos.shape}")
+        batch = qpos.shape[:-1]
+        for name, x, tail in (("T_ee_cam", T_ee_cam, (4, 4)), ("K", K, (3, 3))):
+            if x.shape[-2:] != tail or x.ndim < 2:
+                raise ValueError(f"{name} must be [..., {tail[0]}, {tail[1]}], got {x.shape}")
+            if x.ndim > 2 and x.shape[:-2] != batch:
+                raise ValueError(
+                    f"batch shape mismatch: qpos has batch shape {batch} but {name} has "
+                    f"{x.shape[:-2]}; give {name} the same leading shape or none (shared)")
+        if _is_concrete(T_ee_cam):
+            check_rigid(np.asarray(T_ee_cam))
+        if _is_concrete(K):
+            check_intrinsics(np.asarray(K), height, width)
+        n = int(np.prod(batch)) if batch else 1
+        cam_b, K_b = T_ee_cam.ndim > 2, K.ndim > 2
+        out = _render_batch(
+            self.geometry, self.mjx_model, qpos.reshape(n, nq).astype(jnp.float32),
+            (T_ee_cam.reshape(n, 4, 4) if cam_b else T_ee_cam).astype(jnp.float32),
+            (K.reshape(n, 3, 3) if K_b else K).astype(jnp.float32),
+            jnp.float32(self.znear), body_id=self.body_id, height=height, width=width,
+            dilate_px=dilate_px, paint=self.paint, cull_back=self.cull_back, cam_batched=cam_b,
+            K_batched=K_b)
+        return out.reshape(batch + (height, width))
+
+
+_CACHE: dict[tuple, tuple[Any, MaskRenderer]] = {}
+
+
+def mask_renderer(embodiment, mode: str = "convex", **kwargs) -> MaskRenderer:
+    """The (cached) `MaskRenderer` of an embodiment's `ee_geoms` and wrist-camera body."""
+    key = (id(embodiment), mode, tuple(sorted(kwargs.items())))
+    hit = _CACHE.get(key)
+    if hit is None or hit[0] is not embodiment:
+        r = MaskRenderer(embodiment.mj_model, embodiment.ee_geoms, embodiment.wrist_camera.body,
+                         mode=mode, mjx_model=getattr(embodiment, "mjx_model", None), **kwargs)
+        _CACHE[key] = hit = (embodiment, r)
+    return hit[1]
+
+
+def render_mask(embodiment, qpos: Float[Array, "*b nq"], T_ee_cam: Float[Array, "*b 4 4"],
+                K: Float[Array, "*b 3 3"], height: int, width: int, dilate_px: int = 0, *,
+                mode: str = "convex") -> Bool[Array, "*b height width"]:
+    """Embodiment mask(s): end-effector geoms seen from the wrist camera (paper eq. 1).
+
+    embodiment: a `cloak_jax.robots.Embodiment` (uses `mj_model`, `mjx_model`, `ee_geoms` and
+      `wrist_camera.body`).
+    qpos: [*b, nq] joint positions (see `Embodiment.qpos`). Only the gripper joints matter.
+    T_ee_cam: [*b, 4, 4] or [4, 4], camera pose in the `wrist_camera.body` frame, OpenCV optical
+      frame (x right, y down, z forward), m.
+    K: [*b, 3, 3] or [3, 3] pinhole intrinsics for a height x width image; OpenCV pixel
+      convention (integer (u, v) = pixel centres).
+    dilate_px: radius in px of the disk the mask is dilated by (0: none).
+    mode: "convex" (default, fast, may grow the mask by <= the projected 0.2 mm hull tolerance)
+      or "exact" (every triangle; slower).
+    Returns bool [*b, height, width]: True where the end-effector is.
+    """
+    return mask_renderer(embodiment, mode)(qpos, T_ee_cam, K, height, width, dilate_px)

@@ -1,0 +1,335 @@
+"""cloak_jax.raster against MuJoCo's own segmentation render, on small hand-written scenes.
+
+The scene: an "arm" link (hinge) carrying a rigid "hand" body (the camera's body) with a box
+palm and a non-convex L-shaped mesh, a finger on a slide joint (box) and one on a hinge
+(capsule, sphere, cylinder, ellipsoid). The camera is rigid on "hand" and looks at the fingers.
+"""
+
+from __future__ import annotations
+
+import types
+
+import jax
+import mujoco
+import numpy as np
+import pytest
+
+from cloak_jax import raster
+from cloak_jax.raster import kernel, mesh, render
+
+H, W = 96, 128
+K = np.array([[88.0, 0.0, 66.3], [0.0, 84.0, 45.9], [0.0, 0.0, 1.0]])  # off-centre principal point
+MASK_GEOMS = ("palm", "lpart", "f1g", "f2g", "f2s", "f2c", "f2e")
+
+
+def _l_prism():
+    """Extruded L (non-convex), 1.2 cm thick, outward-wound faces."""
+    pts = np.array([[0, 0], [0.04, 0], [0.04, 0.01], [0.01, 0.01], [0.01, 0.05], [0, 0.05]])
+    n = len(pts)
+    v = np.concatenate([np.c_[pts, np.zeros(n)], np.c_[pts, np.full(n, 0.012)]])
+    cap = [(0, 1, 2), (0, 2, 3), (0, 3, 4), (0, 4, 5)]
+    f = [c[::-1] for c in cap] + [(a + n, b + n, c + n) for a, b, c in cap]
+    for i in range(n):
+        j = (i + 1) % n
+        f += [(i, j, j + n), (i, j + n, i + n)]
+    return v, np.array(f)
+
+
+def _scene_xml() -> str:
+    v, f = _l_prism()
+    return f"""<mujoco><default><geom contype='0' conaffinity='0'/></default>
+<asset><mesh name='L' vertex='{' '.join(map(str, v.ravel()))}'
+             face='{' '.join(map(str, f.ravel()))}'/></asset>
+<worldbody>
+ <body name='arm' pos='0.3 0.1 0.5'><joint name='j0' type='hinge' axis='0 1 0'/>
+  <geom name='link' type='capsule' size='0.03 0.1' pos='0 0 0.15'/>
+  <body name='hand' euler='0.3 0.2 0.1'>
+   <geom name='palm' type='box' size='0.04 0.02 0.01' pos='0 0 -0.02'/>
+   <geom name='lpart' type='mesh' mesh='L' pos='-0.02 -0.03 -0.05' euler='0.4 0 0.3'/>
+   <body name='f1' pos='0.02 0 -0.04'><joint name='s1' type='slide' axis='1 0 0'/>
+     <geom name='f1g' type='box' size='0.005 0.01 0.03' pos='0 0 -0.03'/></body>
+   <body name='f2' pos='-0.02 0 -0.04'><joint name='h2' type='hinge' axis='0 1 0'/>
+     <geom name='f2g' type='capsule' size='0.006 0.025' pos='0 0 -0.03'/>
+     <geom name='f2s' type='sphere' size='0.01' pos='0 0.01 -0.06'/>
+     <geom name='f2c' type='cylinder' size='0.008 0.01' pos='0.01 -0.01 -0.05' euler='1 0 0'/>
+     <geom name='f2e' type='ellipsoid' size='0.012 0.006 0.009' pos='-0.01 0 -0.065'/>
+   </body>
+  </body>
+ </body>
+</worldbody></mujoco>"""
+
+
+def _T_hand_cam() -> np.ndarray:
+    """Nominal camera on the hand: 4 cm off in y, 1 cm up, looking down the fingers (OpenCV)."""
+    T = np.eye(4)
+    a = -0.4
+    Rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0]) @ Rx
+    T[:3, 3] = [0.0, 0.04, 0.01]
+    return T
+
+
+def _rot(axis_angle: np.ndarray) -> np.ndarray:
+    R = np.zeros(9)
+    q = np.zeros(4)
+    angle = np.linalg.norm(axis_angle)
+    mujoco.mju_axisAngle2Quat(q, axis_angle / max(angle, 1e-12), angle)
+    mujoco.mju_quat2Mat(R, q)
+    return R.reshape(3, 3)
+
+
+def _random_case(rng):
+    """qpos ~ (arm U[-1, 1] rad, slide U[-2, 2] cm, hinge U[-0.5, 0.5] rad); camera +-1 cm, +-5 deg."""
+    q = np.array([rng.uniform(-1, 1), rng.uniform(-0.02, 0.02), rng.uniform(-0.5, 0.5)])
+    T = _T_hand_cam()
+    T[:3, 3] += rng.uniform(-0.01, 0.01, 3)
+    T[:3, :3] = T[:3, :3] @ _rot(np.deg2rad(rng.uniform(-5, 5, 3)))
+    return q, T
+
+
+@pytest.fixture(scope="module")
+def model():
+    return mujoco.MjModel.from_xml_string(_scene_xml())
+
+
+@pytest.fixture(scope="module")
+def geom_ids(model):
+    return [model.geom(n).id for n in MASK_GEOMS]
+
+
+@pytest.fixture(scope="module")
+def reference(model, geom_ids):
+    r = raster.MujocoMaskRenderer(model, geom_ids, H, W)
+    yield r
+    r.close()
+
+
+@pytest.fixture(scope="module", params=["convex", "exact"])
+def ours(request, model, geom_ids):
+    return raster.MaskRenderer(model, geom_ids, "hand", mode=request.param)
+
+
+def _ref_mask(reference, q, T_hand_cam, K_=K):
+    reference.set_state(q)
+    return reference.render(reference.body_pose("hand") @ T_hand_cam, K_)
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def test_matches_mujoco_segmentation(ours, reference):
+    """>= 0.99 IoU on random states and camera perturbations; a few tie pixels at most."""
+    rng = np.random.default_rng(0)
+    cases = [_random_case(rng) for _ in range(24)]
+    qs = np.stack([c[0] for c in cases])
+    Ts = np.stack([c[1] for c in cases])
+    masks = np.asarray(ours(qs, Ts, K, H, W))  # one batched call
+    assert masks.shape == (24, H, W) and masks.dtype == bool
+    for m, (q, T) in zip(masks, cases):
+        ref = _ref_mask(reference, q, T)
+        assert ref.sum() > 500  # the view is not trivially empty
+        assert _iou(m, ref) >= 0.99
+        assert (m ^ ref).sum() <= 0.01 * ref.sum()
+
+
+def test_batched_equals_single_and_one_trace(ours):
+    rng = np.random.default_rng(1)
+    cases = [_random_case(rng) for _ in range(3)]
+    qs = np.stack([c[0] for c in cases])
+    Ts = np.stack([c[1] for c in cases])
+    batched = np.asarray(ours(qs.reshape(3, 1, 3), Ts.reshape(3, 1, 4, 4), K, H, W))
+    assert batched.shape == (3, 1, H, W)
+    before = render._render_batch._cache_size()
+    for i, (q, T) in enumerate(cases):
+        single = np.asarray(ours(q, T, K, H, W))
+        assert single.shape == (H, W)
+        np.testing.assert_array_equal(single, batched[i, 0])
+    assert render._render_batch._cache_size() - before <= 1  # one trace for all single calls
+
+
+def test_only_gripper_joints_matter(ours):
+    """The camera rides on the hand: moving the arm joint leaves the mask unchanged."""
+    q, T = _random_case(np.random.default_rng(2))
+    qs = np.stack([q, q + [0.7, 0, 0], q + [-1.3, 0, 0]])
+    m = np.asarray(ours(qs, T, K, H, W))
+    np.testing.assert_array_equal(m[0], m[1])
+    np.testing.assert_array_equal(m[0], m[2])
+    moved = np.asarray(ours(q + [0, 0.01, 0], T, K, H, W))  # the slide finger moves
+    assert (moved ^ m[0]).sum() > 20
+
+
+def test_convex_mode_contains_exact(model, geom_ids):
+    """Hull pieces are supersets: convex mask >= exact mask, and differ by a thin rim at most."""
+    exact = raster.MaskRenderer(model, geom_ids, "hand", mode="exact")
+    convex = raster.MaskRenderer(model, geom_ids, "hand", mode="convex")
+    assert convex.pieces.faces.shape[0] < exact.pieces.faces.shape[0]
+    rng = np.random.default_rng(3)
+    cases = [_random_case(rng) for _ in range(8)]
+    qs, Ts = np.stack([c[0] for c in cases]), np.stack([c[1] for c in cases])
+    me, mc = np.asarray(exact(qs, Ts, K, H, W)), np.asarray(convex(qs, Ts, K, H, W))
+    assert not (me & ~mc).any()
+    assert (mc & ~me).sum() <= 0.01 * me.sum()
+
+
+def test_near_plane_cut(ours, reference, model, geom_ids):
+    """Camera 3 mm above the palm with a 1 cm near plane: the palm is cut; matches MuJoCo."""
+    znear = 0.01
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [0.01, 0.0, -0.007]  # the palm's top face is at z = -0.01 of the hand
+    q = np.array([0.2, 0.0, 0.1])
+    ref = raster.MujocoMaskRenderer(model, geom_ids, H, W, znear=znear)
+    ours_near = raster.MaskRenderer(model, geom_ids, "hand", mode=ours.mode, znear=znear)
+    try:
+        r = _ref_mask(ref, q, T)
+    finally:
+        ref.close()
+    m = np.asarray(ours_near(q, T, K, H, W))
+    assert 0 < r.sum() < H * W  # the cut is visible: neither empty nor full
+    assert _iou(m, r) >= 0.99
+    if ours.mode == "exact":  # exact mode culls and clips exactly like OpenGL
+        assert (m ^ r).sum() <= 0.005 * H * W
+
+
+def test_geometry_behind_camera_is_clipped_not_wrapped(model, geom_ids):
+    """Camera looking away from all geoms: empty. A mask never 'wraps' through infinity."""
+    r = raster.MaskRenderer(model, geom_ids, "hand", mode="exact")
+    T = np.eye(4)  # OpenCV z = hand +z; every mask geom lies at hand z < -0.01, behind it
+    T[:3, 3] = [0.0, 0.0, 0.005]
+    m = np.asarray(r(np.zeros(3), T, K, H, W))
+    assert m.dtype == bool and not m.any()
+
+
+def test_box_filling_the_view_and_straddling_the_camera_plane():
+    """A big box 5 cm ahead covers every pixel; one that straddles z = 0 matches MuJoCo."""
+    xml = """<mujoco><worldbody><body name='b'><joint type='slide'/>
+      <geom name='big' type='box' size='1 1 0.01' pos='0 0 0.06' contype='0' conaffinity='0'/>
+      <geom name='bar' type='box' size='0.003 0.3 0.02' pos='0.006 0 0' euler='0.3 0 0'
+            contype='0' conaffinity='0'/></body></worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    T = np.eye(4)  # camera at the origin of b, looking along +z
+    full = raster.MaskRenderer(m, [0], "b", mode="exact", znear=0.001)
+    out = np.asarray(full(np.zeros(1), T, K, H, W))
+    assert out.all()
+    for mode in ("exact", "convex"):
+        bar = raster.MaskRenderer(m, [1], "b", mode=mode, znear=0.001)
+        ref = raster.MujocoMaskRenderer(m, [1], H, W, znear=0.001)
+        try:
+            ref.set_state(np.zeros(1))
+            r = ref.render(T, K)
+        finally:
+            ref.close()
+        o = np.asarray(bar(np.zeros(1), T, K, H, W))
+        assert 0 < r.sum() < H * W
+        assert _iou(o, r) >= 0.99
+
+
+def test_empty_and_full_no_nan_in_spans():
+    """Spans are finite ints for degenerate, edge-on, behind-camera and padding triangles."""
+    tris = np.array([
+        [[0, 0, 1], [1, 0, 1], [0, 1, 1]],  # in front
+        [[0, 0, -1], [1, 0, -1], [0, 1, -1]],  # behind
+        [[0, 0, 1], [0, 0, 2], [0, 0, 3]],  # degenerate (a line through the camera)
+        [[0, -1, 1], [0, 1, 1], [0, 0, 2]],  # edge-on: its plane holds the camera centre
+        [[-5, -5, 0.5], [5, -5, 0.5], [0, 9, -0.5]],  # straddles the near plane, huge
+    ], np.float32)
+    lo, hi = kernel.triangle_row_spans(tris, np.ones(5, bool), K, H, W, 0.01, cull_back=False)
+    lo, hi = np.asarray(lo), np.asarray(hi)
+    assert lo.dtype == np.int32 and (lo >= 0).all() and (lo <= W).all() and (hi >= -1).all()
+    assert (lo[1:4] > hi[1:4]).all()  # behind / degenerate / edge-on cover nothing
+    assert (lo[0] <= hi[0]).any() and (lo[4] <= hi[4]).any()
+
+
+def test_dilate_matches_opencv_disk():
+    cv2 = pytest.importorskip("cv2")
+    rng = np.random.default_rng(4)
+    mask = rng.random((40, 50)) > 0.985
+    for r in (1, 2, 3, 5):
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+        disk = (yy**2 + xx**2 <= r * r).astype(np.uint8)
+        want = cv2.dilate(mask.astype(np.uint8), disk, borderValue=0) > 0
+        got = np.asarray(jax.jit(kernel.dilate, static_argnums=1)(mask, r))
+        np.testing.assert_array_equal(got, want)
+
+
+def test_render_mask_dilates(ours):
+    q, T = _random_case(np.random.default_rng(5))
+    m0 = np.asarray(ours(q, T, K, H, W))
+    m2 = np.asarray(ours(q, T, K, H, W, dilate_px=2))
+    np.testing.assert_array_equal(m2, np.asarray(kernel.dilate(m0, 2)))
+    assert m2.sum() > m0.sum()
+
+
+def test_paint_modes_agree(model, geom_ids):
+    a = raster.MaskRenderer(model, geom_ids, "hand", mode="convex", paint="compare")
+    b = raster.MaskRenderer(model, geom_ids, "hand", mode="convex", paint="scatter")
+    q, T = _random_case(np.random.default_rng(6))
+    np.testing.assert_array_equal(np.asarray(a(q, T, K, H, W)), np.asarray(b(q, T, K, H, W)))
+
+
+def test_render_mask_with_embodiment_like(model, geom_ids):
+    """`render_mask` reads mj_model / ee_geoms / wrist_camera.body from an Embodiment."""
+    emb = types.SimpleNamespace(mj_model=model, ee_geoms=np.array(geom_ids),
+                                wrist_camera=types.SimpleNamespace(body="hand"))
+    q, T = _random_case(np.random.default_rng(7))
+    m = np.asarray(raster.render_mask(emb, q, T, K, H, W))
+    direct = raster.MaskRenderer(model, geom_ids, "hand")
+    np.testing.assert_array_equal(m, np.asarray(direct(q, T, K, H, W)))
+    assert raster.mask_renderer(emb) is raster.mask_renderer(emb)  # prepared once
+
+
+def test_primitive_tessellation_is_closed_and_outward(model):
+    for name in ("palm", "f2g", "f2s", "f2c", "f2e"):
+        v, f = mesh.geom_triangles(model, model.geom(name).id)
+        tri = v[f]
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        # Divergence theorem: outward winding gives a positive volume ...
+        assert np.einsum("ij,ij->i", tri[:, 0], normal).sum() / 6 > 0
+        # ... and every edge appears once in each direction (closed, consistently wound).
+        edges = {(a, b) for a, b, c in f} | {(b, c) for a, b, c in f} | {(c, a) for a, b, c in f}
+        assert all((b, a) in edges for a, b in edges)
+
+
+# --- bad input ------------------------------------------------------------------------------
+
+
+def test_bad_intrinsics(ours):
+    q, T = _random_case(np.random.default_rng(8))
+    K_big = np.array([[700.0, 0, 650], [0, 700, 361], [0, 0, 1]])  # 1280 x 720 values
+    with pytest.raises(ValueError, match="does not match a 96 x 128"):
+        ours(q, T, K_big, H, W)
+    K_droid = np.array([[175.0, 0, 162], [0, 175, 90], [0, 0, 1]])  # a 180 x 320 camera
+    raster.check_intrinsics(K_droid, 180, 320)
+    with pytest.raises(ValueError, match="does not match a 320 x 180"):
+        ours(q, T, K_droid, 320, 180)  # height and width swapped
+    with pytest.raises(ValueError, match="positive focal"):
+        ours(q, T, K * np.array([[-1, 1, 1], [1, 1, 1], [1, 1, 1]]), H, W)
+    with pytest.raises(ValueError, match=r"\[..., 3, 3\]"):
+        ours(q, T, K[:2], H, W)
+
+
+def test_bad_T_ee_cam(ours):
+    q, T = _random_case(np.random.default_rng(9))
+    scaled = T.copy()
+    scaled[:3, :3] *= 1.1
+    with pytest.raises(ValueError, match="not a rigid transform"):
+        ours(q, scaled, K, H, W)
+    mirrored = T.copy()
+    mirrored[:3, 0] *= -1
+    with pytest.raises(ValueError, match="not a rigid transform"):
+        ours(q, mirrored, K, H, W)
+    bottom = T.copy()
+    bottom[3, 0] = 0.5
+    with pytest.raises(ValueError, match="last row"):
+        ours(q, bottom, K, H, W)
+
+
+def test_batch_shape_mismatch(ours):
+    q, T = _random_case(np.random.default_rng(10))
+    with pytest.raises(ValueError, match="batch shape mismatch"):
+        ours(np.stack([q] * 4), np.stack([T] * 3), K, H, W)
+    with pytest.raises(ValueError, match="batch shape mismatch"):
+        ours(np.stack([q] * 4), T, np.stack([K] * 2), H, W)
+    with pytest.raises(ValueError, match="nq"):
+        ours(q[:2], T, K, H, W)
