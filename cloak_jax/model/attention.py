@@ -27,12 +27,13 @@ def attention(
     q: Float[Array, "b t n h"],
     k: Float[Array, "b s k h"],
     v: Float[Array, "b s k h"],
-    mask: Bool[Array, "b t s"] | None,
+    mask: Bool[Array, "b t s"] | Bool[Array, "b 1 s"] | None,
 ) -> Float[Array, "b t n h"]:
     """softmax(q k^T + A) v with A = MASK_VALUE where ~mask. q must already be scaled.
 
+    mask [b, t, s], or [b, 1, s] for a key-only mask shared by all queries (the ViT's: cheaper,
+    nothing [t, s]-sized is built). mask=None: every key is readable, no masking work at all.
     Logits and softmax are float32 whatever the input dtype; the output has v's dtype.
-    mask=None means every key is readable (no masking work at all).
     """
     b, t, n, h = q.shape
     nk = k.shape[2]
@@ -40,12 +41,13 @@ def attention(
     q = q.reshape(b, t, nk, n // nk, h)
     logits = jnp.einsum("btkgh,bskh->bkgts", q, k, preferred_element_type=jnp.float32)
     if mask is not None:
-        assert mask.shape == (b, t, k.shape[1]), (mask.shape, (b, t, k.shape[1]))
-        m = mask[:, None, None, :, :]  # [b, 1, 1, t, s]
-        logits = jnp.where(m, logits, MASK_VALUE)
+        assert mask.shape in ((b, t, k.shape[1]), (b, 1, k.shape[1])), (mask.shape, (b, t, k.shape[1]))
+        logits = jnp.where(mask[:, None, None, :, :], logits, MASK_VALUE)  # mask -> [b, 1, 1, t|1, s]
     probs = jax.nn.softmax(logits, axis=-1)
+    out = jnp.einsum("bkgts,bskh->btkgh", probs.astype(v.dtype), v).reshape(b, t, n, h)
     if mask is not None:
-        # Fully masked rows: zero, not uniform over masked keys.
-        probs = jnp.where(jnp.any(m, axis=-1, keepdims=True), probs, 0.0)
-    out = jnp.einsum("bkgts,bskh->btkgh", probs.astype(v.dtype), v)
-    return out.reshape(b, t, n, h)
+        # Fully masked rows read nothing: zero them (softmax would be uniform over masked keys).
+        # Done on the [b, t, n, h] output, which is smaller than the [b, n, t, s] probabilities.
+        row_ok = jnp.any(mask, axis=-1)[:, :, None, None]  # [b, t|1, 1, 1]
+        out = jnp.where(row_ok, out, jnp.zeros((), out.dtype))
+    return out

@@ -99,10 +99,8 @@ class ViT(nnx.Module):
         x = x + self.pos_embedding[...].astype(dt)
         assert x.shape == (b, cfg.num_patches, cfg.width), x.shape
 
-        # key mask [b, t, s]: query t may read key s iff s is not masked (same for every query).
-        mask = None
-        if patch_mask is not None:
-            mask = jnp.broadcast_to(~patch_mask[:, None, :], (b, cfg.num_patches, cfg.num_patches))
+        # Key-only mask [b, 1, s]: every query may read key s iff patch s is not masked.
+        mask = None if patch_mask is None else ~patch_mask[:, None, :]
 
         def body(x, p):
             return _block(p, x, mask), None

@@ -167,21 +167,58 @@ class Pi05(nnx.Module):
         _, out, _ = self.llm(prefix, tokens, cond, pos0, pos1, mask)
         return self._velocity_out(out)
 
-    def compute_loss(self, rng: jax.Array, batch: Batch) -> Float[Array, ""]:
-        """Flow-matching MSE, averaged over batch, chunk and action dims (a scalar)."""
+    def compute_loss(self, rng: jax.Array, batch: Batch, num_noise: int = 1) -> Float[Array, ""]:
+        """Flow-matching MSE, averaged over batch, noise draws, chunk and action dims (a scalar).
+
+        num_noise: (noise, t) draws per example. 1 = openpi (one joint prefix + suffix pass).
+        K > 1 runs the prefix once into a KV cache shared by the K suffix passes (the prefix never
+        reads the suffix, so this is the same loss), cutting gradient variance for ~free.
+        """
         actions = batch.actions.astype(jnp.float32)
-        if actions.shape[1:] != (self.config.action_horizon, self.config.action_dim):
-            raise ValueError(f"actions {actions.shape}, expected [b, {self.config.action_horizon}, {self.config.action_dim}]")
+        cfg = self.config
+        if actions.shape[1:] != (cfg.action_horizon, cfg.action_dim):
+            raise ValueError(f"actions {actions.shape}, expected [b, {cfg.action_horizon}, {cfg.action_dim}]")
+        b, K = actions.shape[0], num_noise
         noise_rng, time_rng = jax.random.split(rng)
-        noise = jax.random.normal(noise_rng, actions.shape)
+        noise = jax.random.normal(noise_rng, (K, *actions.shape))
         # !!! openpi convention: t = 1 is noise, t = 0 is data. t ~ Beta(1.5, 1) * 0.999 + 0.001.
-        t = jax.random.beta(time_rng, 1.5, 1.0, (actions.shape[0],)) * 0.999 + 0.001
-        x_t = t[:, None, None] * noise + (1.0 - t[:, None, None]) * actions
-        u_t = noise - actions  # dx_t/dt
-        v_t = self.velocity(batch.observation, x_t, t)
+        t = jax.random.beta(time_rng, 1.5, 1.0, (K, b)) * 0.999 + 0.001
+        x_t = t[..., None, None] * noise + (1.0 - t[..., None, None]) * actions[None]
+        u_t = noise - actions[None]  # dx_t/dt
+        if K == 1:
+            v_t = self.velocity(batch.observation, x_t[0], t[0])[None]
+        else:
+            (k, v), key_readable, pos1 = self.prefix_cache(batch.observation)
+            rep = lambda x, axis: jnp.concatenate([x] * K, axis=axis)  # noqa: E731  index = draw * b + example
+            cache = ((rep(k, 1), rep(v, 1)), rep(key_readable, 0), rep(pos1, 0))
+            v_t = self.suffix_velocity(cache, x_t.reshape(K * b, *x_t.shape[2:]), t.reshape(K * b))
+            v_t = v_t.reshape(K, b, *v_t.shape[1:])
         return jnp.mean(jnp.square(v_t - u_t))
 
     # ------------------------------------------------------------------ inference
+
+    def prefix_cache(self, obs: Observation):
+        """Run the prefix once: (stacked KV cache [L, b, s0, k, h] x2, key_readable [b, s0], suffix positions [b, H])."""
+        cfg = self.config
+        check_observation(cfg, obs)
+        prefix = self.embed_prefix(obs)
+        _, key_readable = prefix_masks(cfg, obs)
+        pos0, pos1 = token_positions(cfg, obs)
+        prefix_mask = key_readable[:, None, :]  # [b, 1, s0]: key-only, the same for every prefix query
+        _, _, kv_cache = self.llm(prefix, None, None, pos0, None, prefix_mask, return_kv=True)
+        return kv_cache, key_readable, pos1
+
+    def suffix_velocity(self, cache, x_t: jax.Array, t: jax.Array) -> Float[Array, "b H a"]:
+        """v(x_t, t) of the action expert reading a `prefix_cache`."""
+        kv_cache, key_readable, pos1 = cache
+        b, s0 = key_readable.shape
+        H = self.config.action_horizon
+        suffix_mask = jnp.concatenate(
+            [jnp.broadcast_to(key_readable[:, None, :], (b, H, s0)), jnp.ones((b, H, H), bool)], axis=2
+        )
+        tokens, cond = self.embed_suffix(x_t, t)
+        _, out, _ = self.llm(None, tokens, cond, None, pos1, suffix_mask, kv_cache=kv_cache)
+        return self._velocity_out(out)
 
     def sample_actions(
         self,
@@ -192,27 +229,16 @@ class Pi05(nnx.Module):
     ) -> Float[Array, "b H a"]:
         """Euler-integrate from noise (t = 1) to actions (t = 0), the prefix run once into a KV cache."""
         cfg = self.config
-        check_observation(cfg, observation)
         num_steps = num_steps or cfg.num_sample_steps
-        H, A = cfg.action_horizon, cfg.action_dim
-        prefix = self.embed_prefix(observation)
-        _, key_readable = prefix_masks(cfg, observation)
-        pos0, pos1 = token_positions(cfg, observation)
-        b, s0 = key_readable.shape
-        prefix_mask = jnp.broadcast_to(key_readable[:, None, :], (b, s0, s0))
-        _, _, kv_cache = self.llm(prefix, None, None, pos0, None, prefix_mask, return_kv=True)
-        suffix_mask = jnp.concatenate(
-            [jnp.broadcast_to(key_readable[:, None, :], (b, H, s0)), jnp.ones((b, H, H), bool)], axis=2
-        )
+        cache = self.prefix_cache(observation)
+        b = cache[1].shape[0]
         if noise is None:
-            noise = jax.random.normal(rng, (b, H, A))
+            noise = jax.random.normal(rng, (b, cfg.action_horizon, cfg.action_dim))
         dt = -1.0 / num_steps
 
         def step(i, x_t):
             t = jnp.full((b,), 1.0 + i * dt, jnp.float32)
-            tokens, cond = self.embed_suffix(x_t, t)
-            _, out, _ = self.llm(None, tokens, cond, None, pos1, suffix_mask, kv_cache=kv_cache)
-            return x_t + dt * self._velocity_out(out)
+            return x_t + dt * self.suffix_velocity(cache, x_t, t)
 
         return jax.lax.fori_loop(0, num_steps, step, noise.astype(jnp.float32))
 

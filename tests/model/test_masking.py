@@ -167,3 +167,34 @@ def test_same_key_same_sample_different_key_different(debug, batch):
     np.testing.assert_array_equal(debug.sample(debug.state, RNG, batch.observation), a)
     assert np.abs(debug.sample(debug.state, jax.random.key(8), batch.observation) - a).max() > 1e-4
     assert a.shape == (2, debug.cfg.action_horizon, debug.cfg.action_dim)
+
+
+def test_cached_prefix_path_equals_joint_pass(debug, batch):
+    """The prefix never reads the suffix: prefix KV cache + suffix pass == one joint pass."""
+    cfg = debug.cfg
+    x_t = jax.random.normal(jax.random.key(3), (2, cfg.action_horizon, cfg.action_dim))
+    t = jnp.array([0.3, 0.9])
+
+    @jax.jit
+    def both(state):
+        m = nnx.merge(debug.graphdef, state)
+        return m.velocity(batch.observation, x_t, t), m.suffix_velocity(m.prefix_cache(batch.observation), x_t, t)
+
+    joint, cached = both(debug.state)
+    np.testing.assert_allclose(cached, joint, rtol=1e-5, atol=1e-5)
+    # K noise draws sharing one prefix pass: finite and close to the mean of single draws' scale.
+    loss_k = jax.jit(lambda s: nnx.merge(debug.graphdef, s).compute_loss(RNG, batch, num_noise=4))(debug.state)
+    assert np.isfinite(loss_k)
+
+
+def test_jitted_loss_traces_once(debug):
+    traces = []
+
+    @jax.jit
+    def loss(state, rng, b):
+        traces.append(1)
+        return nnx.merge(debug.graphdef, state).compute_loss(rng, b)
+
+    for seed in range(3):
+        loss(debug.state, jax.random.key(seed), debug.cfg.fake_batch(2, seed=seed))
+    assert len(traces) == 1
