@@ -86,17 +86,22 @@ class ViT(nnx.Module):
         self.norm_bias = nnx.Param(jnp.zeros((D,)))
         self.head = nnx.Linear(D, out_width, kernel_init=nnx.initializers.lecun_normal(), rngs=rngs)
 
-    def __call__(
-        self, images: Float[Array, "b hh ww 3"], patch_mask: Bool[Array, "b p"] | None
-    ) -> Float[Array, "b p d"]:
+    def embed_patches(self, images: Float[Array, "b hh ww 3"]) -> Float[Array, "b p D"]:
+        """Conv(P x P, stride P) as a per-patch matmul (patches row-major), plus position embeddings."""
         cfg, dt = self.cfg, self.dtype
-        b = images.shape[0]
         patches = einops.rearrange(
             images.astype(dt), "b (gh p) (gw q) c -> b (gh gw) (p q c)", p=cfg.patch_size, q=cfg.patch_size
         )
         kernel = self.patch_kernel[...].reshape(-1, cfg.width).astype(dt)  # HWIO -> [(p q c), D]
         x = patches @ kernel + self.patch_bias[...].astype(dt)
-        x = x + self.pos_embedding[...].astype(dt)
+        return x + self.pos_embedding[...].astype(dt)
+
+    def __call__(
+        self, images: Float[Array, "b hh ww 3"], patch_mask: Bool[Array, "b p"] | None
+    ) -> Float[Array, "b p d"]:
+        cfg = self.cfg
+        b = images.shape[0]
+        x = self.embed_patches(images)
         assert x.shape == (b, cfg.num_patches, cfg.width), x.shape
 
         # Key-only mask [b, 1, s]: every query may read key s iff patch s is not masked.
@@ -107,4 +112,5 @@ class ViT(nnx.Module):
 
         x, _ = scan_layers(body, x, params_of(self.blocks, BLOCK_PARAMS), self.remat)
         x = layer_norm(x, self.norm_scale[...], self.norm_bias[...])
+        dt = self.dtype
         return (x @ self.head.kernel[...].astype(dt) + self.head.bias[...].astype(dt)).astype(dt)
