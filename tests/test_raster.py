@@ -104,7 +104,7 @@ def reference(model, geom_ids):
     r.close()
 
 
-@pytest.fixture(scope="module", params=["convex", "exact"])
+@pytest.fixture(scope="module", params=["exact", "spans"])
 def ours(request, model, geom_ids):
     return raster.MaskRenderer(model, geom_ids, "hand", mode=request.param)
 
@@ -159,17 +159,30 @@ def test_only_gripper_joints_matter(ours):
     assert (moved ^ m[0]).sum() > 20
 
 
-def test_convex_mode_contains_exact(model, geom_ids):
-    """Hull pieces are supersets: convex mask >= exact mask, and differ by a thin rim at most."""
+def test_exact_and_spans_agree(model, geom_ids):
+    """Two independent algorithms (winding of silhouette edges; per-triangle row spans)."""
     exact = raster.MaskRenderer(model, geom_ids, "hand", mode="exact")
-    convex = raster.MaskRenderer(model, geom_ids, "hand", mode="convex")
-    assert convex.pieces.faces.shape[0] < exact.pieces.faces.shape[0]
+    spans = raster.MaskRenderer(model, geom_ids, "hand", mode="spans")
     rng = np.random.default_rng(3)
     cases = [_random_case(rng) for _ in range(8)]
     qs, Ts = np.stack([c[0] for c in cases]), np.stack([c[1] for c in cases])
-    me, mc = np.asarray(exact(qs, Ts, K, H, W)), np.asarray(convex(qs, Ts, K, H, W))
-    assert not (me & ~mc).any()
-    assert (mc & ~me).sum() <= 0.01 * me.sum()
+    me, ov = exact.render(qs, Ts, K, H, W, return_overflow=True)
+    ms = np.asarray(spans(qs, Ts, K, H, W))
+    assert not np.asarray(ov).any()
+    assert (np.asarray(me) ^ ms).sum() <= 2 * len(cases)  # exact ties may break differently
+
+
+def test_overflow_is_conservative_and_reported(model, geom_ids):
+    """A budget too small for the view: dropped rows are filled, never holes or streaks."""
+    q, T = _random_case(np.random.default_rng(11))
+    full = np.asarray(raster.MaskRenderer(model, geom_ids, "hand")(q, T, K, H, W))
+    tiny = raster.MaskRenderer(model, geom_ids, "hand", budget=200)
+    m, overflow = tiny.render(q, T, K, H, W, return_overflow=True)
+    m, overflow = np.asarray(m), int(overflow)
+    assert overflow > 0
+    assert not (full & ~m).any()  # superset
+    extra_rows = np.nonzero((m & ~full).any(axis=1))[0]
+    assert len(extra_rows) > 0 and m[extra_rows].all()  # the extra pixels are whole rows
 
 
 def test_near_plane_cut(ours, reference, model, geom_ids):
@@ -188,8 +201,7 @@ def test_near_plane_cut(ours, reference, model, geom_ids):
     m = np.asarray(ours_near(q, T, K, H, W))
     assert 0 < r.sum() < H * W  # the cut is visible: neither empty nor full
     assert _iou(m, r) >= 0.99
-    if ours.mode == "exact":  # exact mode culls and clips exactly like OpenGL
-        assert (m ^ r).sum() <= 0.005 * H * W
+    assert (m ^ r).sum() <= 0.002 * H * W  # culls and clips like OpenGL
 
 
 def test_geometry_behind_camera_is_clipped_not_wrapped(model, geom_ids):
@@ -212,7 +224,7 @@ def test_box_filling_the_view_and_straddling_the_camera_plane():
     full = raster.MaskRenderer(m, [0], "b", mode="exact", znear=0.001)
     out = np.asarray(full(np.zeros(1), T, K, H, W))
     assert out.all()
-    for mode in ("exact", "convex"):
+    for mode in ("exact", "spans"):
         bar = raster.MaskRenderer(m, [1], "b", mode=mode, znear=0.001)
         ref = raster.MujocoMaskRenderer(m, [1], H, W, znear=0.001)
         try:
@@ -259,13 +271,6 @@ def test_render_mask_dilates(ours):
     m2 = np.asarray(ours(q, T, K, H, W, dilate_px=2))
     np.testing.assert_array_equal(m2, np.asarray(kernel.dilate(m0, 2)))
     assert m2.sum() > m0.sum()
-
-
-def test_paint_modes_agree(model, geom_ids):
-    a = raster.MaskRenderer(model, geom_ids, "hand", mode="convex", paint="compare")
-    b = raster.MaskRenderer(model, geom_ids, "hand", mode="convex", paint="scatter")
-    q, T = _random_case(np.random.default_rng(6))
-    np.testing.assert_array_equal(np.asarray(a(q, T, K, H, W)), np.asarray(b(q, T, K, H, W)))
 
 
 def test_render_mask_with_embodiment_like(model, geom_ids):

@@ -8,12 +8,12 @@ geom set given directly), `MujocoMaskRenderer` (MuJoCo's segmentation render: th
 
 from cloak_jax.raster.figure import overlay, write_overlay_png
 from cloak_jax.raster.kernel import dilate
-from cloak_jax.raster.mesh import Pieces, prepare
+from cloak_jax.raster.mesh import Mesh, prepare
 from cloak_jax.raster.reference import MujocoMaskRenderer
 from cloak_jax.raster.render import (MaskRenderer, check_intrinsics, check_rigid,
                                      mask_renderer, render_mask)
 
 __all__ = [
-    "MaskRenderer", "MujocoMaskRenderer", "Pieces", "check_intrinsics", "check_rigid", "dilate",
+    "MaskRenderer", "Mesh", "MujocoMaskRenderer", "check_intrinsics", "check_rigid", "dilate",
     "mask_renderer", "overlay", "prepare", "render_mask", "write_overlay_png",
 ]

@@ -21,10 +21,10 @@ clamping, and a triangle whose plane holds the camera centre (det = 0) covers no
 Back-facing triangles are culled by default, as MuJoCo's renderer does (this only matters for
 open meshes, or where the near plane cuts a closed one open).
 
-Spans are merged per *piece*: a piece is a set of triangles whose covered region is convex in
-every row (a closed convex hull, or a single triangle), so its row coverage is one interval
-[min lo, max hi]. Pieces are painted either by comparison (cheap for few pieces) or by a
-difference array (for many pieces, e.g. every triangle of the exact mode).
+Spans can be merged per *piece*, a set of triangles whose covered region is convex in every
+row (e.g. a closed convex hull), whose row coverage is then one interval [min lo, max hi];
+`render.py`'s "spans" mode uses one triangle per piece. Spans are painted with a difference
+array. This kernel costs O(triangles x rows); `winding.py` is the fast one (same pixels).
 
 Axis legend: p pieces, f triangles per piece (padded), h rows, w columns.
 """
@@ -104,13 +104,6 @@ def piece_row_spans(
     """Row spans of convex pieces: the min/max over each piece's triangle spans."""
     lo, hi = triangle_row_spans(pieces_cam, valid, K, height, width, znear, cull_back)
     return jnp.min(lo, axis=1), jnp.max(hi, axis=1)
-
-
-def paint_compare(lo: Int[Array, "p h"], hi: Int[Array, "p h"], width: int) -> Bool[Array, "h w"]:
-    """mask[v, u] = any_p lo[p, v] <= u <= hi[p, v]. Work p*h*w; fuses well on GPU."""
-    cols = jnp.arange(width, dtype=jnp.int32)
-    inside = (lo[:, :, None] <= cols) & (cols <= hi[:, :, None])
-    return jnp.any(inside, axis=0)
 
 
 def paint_scatter(lo: Int[Array, "p h"], hi: Int[Array, "p h"], width: int) -> Bool[Array, "h w"]:

@@ -26,57 +26,71 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 from mujoco import mjx
 
-from cloak_jax.raster import kernel, mesh
+from cloak_jax.raster import kernel, mesh, winding
 
-PAINTS = ("compare", "scatter")
+MODES = ("exact", "spans")
 
 
 @dataclasses.dataclass(frozen=True)
 class _Geometry:
-    """Device arrays of `mesh.Pieces` (a pytree; see mesh.py for the axis legend)."""
+    """Device arrays of `mesh.Mesh` (a pytree; see mesh.py for the axis legend)."""
 
     verts: jax.Array  # [v, 3] geom-frame vertices, m
     vert_geom: jax.Array  # [v] index into geom_ids
-    faces: jax.Array  # [p, f, 3]
-    valid: jax.Array  # [p, f]
+    faces: jax.Array  # [t, 3]
+    edge_verts: jax.Array  # [e, 2]
+    inc_face: jax.Array  # [e, m]
+    inc_sign: jax.Array  # [e, m]
+    face_edges: jax.Array  # [t, 3]
     geom_ids: jax.Array  # [g] MuJoCo geom ids
     static_poses: tuple | None  # (R_wb, p_wb, R_wg, p_wg) for models without dofs, else None
 
 
-jax.tree_util.register_dataclass(
-    _Geometry, data_fields=["verts", "vert_geom", "faces", "valid", "geom_ids", "static_poses"],
-    meta_fields=[])
+_FIELDS = ["verts", "vert_geom", "faces", "edge_verts", "inc_face", "inc_sign", "face_edges",
+           "geom_ids", "static_poses"]
+jax.tree_util.register_dataclass(_Geometry, data_fields=_FIELDS, meta_fields=[])
 
 
 def _render_one(geo: _Geometry, mjx_model, qpos, T_ee_cam, K, znear, *, body_id: int,
-                height: int, width: int, dilate_px: int, paint: str,
-                cull_back: bool) -> Bool[Array, "h w"]:
-    """Mask of one state for one camera. qpos [nq]; T_ee_cam [4, 4]; K [3, 3]."""
+                height: int, width: int, dilate_px: int, mode: str, budget: int,
+                cull_back: bool):
+    """Mask [h, w] and crossing overflow of one state for one camera (qpos [nq], T [4, 4])."""
     if mjx_model is None:  # no degrees of freedom: the poses were computed once on the host
         R_wb, p_wb, R_wg, p_wg = geo.static_poses
     else:
         d = mjx.kinematics(mjx_model, mjx.make_data(mjx_model).replace(qpos=qpos))
         R_wb, p_wb = d.xmat[body_id], d.xpos[body_id]
         R_wg, p_wg = d.geom_xmat[geo.geom_ids], d.geom_xpos[geo.geom_ids]  # [g, 3, 3], [g, 3]
-    # T_cam_geom = T_ee_cam^-1 T_world_body^-1 T_world_geom, with ee = the camera's body.
+    # T_cam_geom = T_ee_cam^-1 T_world_body^-1 T_world_geom, with ee = the camera's body. The
+    # arm's pose cancels in T_world_body^-1 T_world_geom.
     R_ec, p_ec = T_ee_cam[:3, :3], T_ee_cam[:3, 3]
     R_cw = R_ec.T @ R_wb.T  # world -> camera rotation
-    R_cg = jnp.einsum("ij,gjk->gik", R_cw, R_wg)
+    R_cg = jnp.einsum("ij,gjk->gik", R_cw, R_wg)  # [g, 3, 3]
     p_cg = (p_wg - p_wb) @ R_wb @ R_ec - p_ec @ R_ec  # = R_ec^T (R_wb^T (p_wg - p_wb) - p_ec)
-    v_cam = jnp.einsum("vij,vj->vi", R_cg[geo.vert_geom], geo.verts) + p_cg[geo.vert_geom]
-    tris = v_cam[geo.faces]  # [p, f, 3 vertices, 3 xyz]
-    lo, hi = kernel.piece_row_spans(tris, geo.valid, K, height, width, znear, cull_back)
-    m = (kernel.paint_compare if paint == "compare" else kernel.paint_scatter)(lo, hi, width)
-    return kernel.dilate(m, dilate_px)
+    # Per-vertex transform written elementwise (a batched 3x3 matvec is slow on XLA:CPU).
+    A = jnp.concatenate([R_cg.reshape(-1, 9), p_cg], axis=1)[geo.vert_geom]  # [v, 12]
+    x, y, z = geo.verts[:, 0:1], geo.verts[:, 1:2], geo.verts[:, 2:3]
+    v_cam = A[:, 0:9:3] * x + A[:, 1:9:3] * y + A[:, 2:9:3] * z + A[:, 9:12]
+    if mode == "exact":
+        m, overflow = winding.winding_mask(
+            v_cam, geo.faces, geo.edge_verts, geo.inc_face, geo.inc_sign, geo.face_edges, K,
+            height, width, znear, budget)
+    else:  # "spans": every triangle on every row; no budget, slow
+        tris = v_cam[geo.faces][:, None]  # [t, 1 triangle per piece, 3, 3]
+        valid = jnp.ones(tris.shape[:2], bool)
+        lo, hi = kernel.piece_row_spans(tris, valid, K, height, width, znear, cull_back)
+        m, overflow = kernel.paint_scatter(lo, hi, width), jnp.int32(0)
+    return kernel.dilate(m, dilate_px), overflow
 
 
 @functools.partial(jax.jit, static_argnames=(
-    "body_id", "height", "width", "dilate_px", "paint", "cull_back", "cam_batched", "K_batched"))
+    "body_id", "height", "width", "dilate_px", "mode", "budget", "cull_back", "cam_batched",
+    "K_batched"))
 def _render_batch(geo, mjx_model, qpos, T_ee_cam, K, znear, *, body_id, height, width,
-                  dilate_px, paint, cull_back, cam_batched, K_batched):
-    """Jitted core: qpos [n, nq], T_ee_cam [n|-, 4, 4], K [n|-, 3, 3] -> bool [n, h, w]."""
+                  dilate_px, mode, budget, cull_back, cam_batched, K_batched):
+    """Jitted core: qpos [n, nq], T_ee_cam [n|-, 4, 4], K [n|-, 3, 3] -> bool [n, h, w], [n]."""
     one = functools.partial(_render_one, body_id=body_id, height=height, width=width,
-                            dilate_px=dilate_px, paint=paint, cull_back=cull_back)
+                            dilate_px=dilate_px, mode=mode, budget=budget, cull_back=cull_back)
     in_axes = (None, None, 0, 0 if cam_batched else None, 0 if K_batched else None, None)
     return jax.vmap(one, in_axes=in_axes)(geo, mjx_model, qpos, T_ee_cam, K, znear)
 
@@ -133,46 +147,60 @@ class MaskRenderer:
     """Masks of a fixed set of geoms seen from a camera rigid on `body`.
 
     mj_model: the compiled model. geom_ids: geoms whose union is the mask. body: name or id of
-    the body the camera is rigid on. mode: "convex" (hull pieces, fast, conservative within `tol`
-    m) or "exact" (every triangle). paint: "compare" or "scatter" (see kernel.py); default: compare
-    for few pieces, scatter for many. znear: near clip plane in m (default: MuJoCo's
-    `vis.map.znear * stat.extent`, so that we clip where MuJoCo's renderer clips). cull_back:
-    skip back-facing triangles like MuJoCo's renderer (see kernel.py).
+    the body the camera is rigid on.
+    mode: "exact" (default; silhouette-edge winding, `winding.py`) or "spans" (every triangle on
+      every row, `kernel.py`: the same pixels, ~50x slower, no budget; also supports
+      cull_back=False). Both rasterize MuJoCo's meshes unsimplified.
+    budget: crossing slots per image for "exact" (default: 16 per image row, 3,584 at 224 rows;
+      the Robotiq at 224 x 224 needed at most 1,376 over 256 random views). Rows whose
+      crossings overflow are filled (conservative); `render(..., return_overflow=True)` reports
+      the dropped count per image.
+    znear: near clip plane in m (default: MuJoCo's `vis.map.znear * stat.extent`, so that we clip
+      where MuJoCo's renderer clips). cull_back: skip back-facing triangles like MuJoCo's renderer.
     """
 
-    def __init__(self, mj_model: mujoco.MjModel, geom_ids, body, *, mode: str = "convex",
-                 tol: float = 2e-4, paint: str | None = None, znear: float | None = None,
-                 cull_back: bool = True, mjx_model: Any = None):
+    def __init__(self, mj_model: mujoco.MjModel, geom_ids, body, *, mode: str = "exact",
+                 budget: int | None = None, znear: float | None = None, cull_back: bool = True,
+                 mjx_model: Any = None):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if mode == "exact" and not cull_back:
+            raise ValueError('cull_back=False needs mode="spans" (winding counts front faces)')
         self.mj_model = mj_model
         self.body_id = int(mj_model.body(body).id) if isinstance(body, str) else int(body)
-        self.pieces = mesh.prepare(mj_model, geom_ids, mode=mode, tol=tol)
+        self.mesh = mesh.prepare(mj_model, geom_ids)
         self.mode = mode
-        n_pieces = self.pieces.faces.shape[0]
-        self.paint = paint or ("compare" if n_pieces <= 256 else "scatter")
-        if self.paint not in PAINTS:
-            raise ValueError(f"paint must be one of {PAINTS}, got {paint!r}")
+        self.budget = None if budget is None else int(budget)
         self.znear = float(mj_model.vis.map.znear * mj_model.stat.extent if znear is None
                            else znear)
         self.cull_back = bool(cull_back)
-        p = self.pieces
+        msh = self.mesh
         static_poses = None
         if mj_model.nv == 0:  # MJX cannot scan a model without dofs; nothing moves anyway
             d = mujoco.MjData(mj_model)
             mujoco.mj_kinematics(mj_model, d)
             static_poses = tuple(jnp.asarray(x, jnp.float32) for x in (
                 d.xmat[self.body_id].reshape(3, 3), d.xpos[self.body_id],
-                d.geom_xmat[p.geom_ids].reshape(-1, 3, 3), d.geom_xpos[p.geom_ids]))
+                d.geom_xmat[msh.geom_ids].reshape(-1, 3, 3), d.geom_xpos[msh.geom_ids]))
             self.mjx_model = None
         else:
             self.mjx_model = mjx.put_model(mj_model) if mjx_model is None else mjx_model
         self.geometry = _Geometry(
-            verts=jnp.asarray(p.verts), vert_geom=jnp.asarray(p.vert_geom),
-            faces=jnp.asarray(p.faces), valid=jnp.asarray(p.valid),
-            geom_ids=jnp.asarray(p.geom_ids, dtype=jnp.int32), static_poses=static_poses)
+            verts=jnp.asarray(msh.verts), vert_geom=jnp.asarray(msh.vert_geom),
+            faces=jnp.asarray(msh.faces), edge_verts=jnp.asarray(msh.edge_verts),
+            inc_face=jnp.asarray(msh.inc_face), inc_sign=jnp.asarray(msh.inc_sign),
+            face_edges=jnp.asarray(msh.face_edges),
+            geom_ids=jnp.asarray(msh.geom_ids, dtype=jnp.int32), static_poses=static_poses)
 
     def __call__(self, qpos: Float[Array, "*b nq"], T_ee_cam: Float[Array, "*b 4 4"],
                  K: Float[Array, "*b 3 3"], height: int, width: int,
                  dilate_px: int = 0) -> Bool[Array, "*b height width"]:
+        """bool [*b, height, width] (see `render_mask`)."""
+        return self.render(qpos, T_ee_cam, K, height, width, dilate_px)
+
+    def render(self, qpos, T_ee_cam, K, height: int, width: int, dilate_px: int = 0, *,
+               return_overflow: bool = False):
+        """Masks; with return_overflow, also int32 [*b] crossings that did not fit the budget."""
         height, width, dilate_px = int(height), int(width), int(dilate_px)
         if height <= 0 or width <= 0:
             raise ValueError(f"image size must be positive, got {height} x {width}")
@@ -184,7 +212,7 @@ class MaskRenderer:
             raise ValueError(f"qpos must be [..., {nq}] (nq of this model), got {qpos.shape}")
         batch = qpos.shape[:-1]
         for name, x, tail in (("T_ee_cam", T_ee_cam, (4, 4)), ("K", K, (3, 3))):
-            if x.shape[-2:] != tail or x.ndim < 2:
+            if x.ndim < 2 or x.shape[-2:] != tail:
                 raise ValueError(f"{name} must be [..., {tail[0]}, {tail[1]}], got {x.shape}")
             if x.ndim > 2 and x.shape[:-2] != batch:
                 raise ValueError(
@@ -196,20 +224,22 @@ class MaskRenderer:
             check_intrinsics(np.asarray(K), height, width)
         n = int(np.prod(batch)) if batch else 1
         cam_b, K_b = T_ee_cam.ndim > 2, K.ndim > 2
-        out = _render_batch(
+        budget = self.budget if self.budget is not None else 16 * height
+        masks, overflow = _render_batch(
             self.geometry, self.mjx_model, qpos.reshape(n, nq).astype(jnp.float32),
             (T_ee_cam.reshape(n, 4, 4) if cam_b else T_ee_cam).astype(jnp.float32),
             (K.reshape(n, 3, 3) if K_b else K).astype(jnp.float32),
             jnp.float32(self.znear), body_id=self.body_id, height=height, width=width,
-            dilate_px=dilate_px, paint=self.paint, cull_back=self.cull_back, cam_batched=cam_b,
-            K_batched=K_b)
-        return out.reshape(batch + (height, width))
+            dilate_px=dilate_px, mode=self.mode, budget=budget, cull_back=self.cull_back,
+            cam_batched=cam_b, K_batched=K_b)
+        masks = masks.reshape(batch + (height, width))
+        return (masks, overflow.reshape(batch)) if return_overflow else masks
 
 
 _CACHE: dict[tuple, tuple[Any, MaskRenderer]] = {}
 
 
-def mask_renderer(embodiment, mode: str = "convex", **kwargs) -> MaskRenderer:
+def mask_renderer(embodiment, mode: str = "exact", **kwargs) -> MaskRenderer:
     """The (cached) `MaskRenderer` of an embodiment's `ee_geoms` and wrist-camera body."""
     key = (id(embodiment), mode, tuple(sorted(kwargs.items())))
     hit = _CACHE.get(key)
@@ -222,7 +252,7 @@ def mask_renderer(embodiment, mode: str = "convex", **kwargs) -> MaskRenderer:
 
 def render_mask(embodiment, qpos: Float[Array, "*b nq"], T_ee_cam: Float[Array, "*b 4 4"],
                 K: Float[Array, "*b 3 3"], height: int, width: int, dilate_px: int = 0, *,
-                mode: str = "convex") -> Bool[Array, "*b height width"]:
+                mode: str = "exact") -> Bool[Array, "*b height width"]:
     """Embodiment mask(s): end-effector geoms seen from the wrist camera (paper eq. 1).
 
     embodiment: a `cloak_jax.robots.Embodiment` (uses `mj_model`, `mjx_model`, `ee_geoms` and
@@ -233,8 +263,7 @@ def render_mask(embodiment, qpos: Float[Array, "*b nq"], T_ee_cam: Float[Array, 
     K: [*b, 3, 3] or [3, 3] pinhole intrinsics for a height x width image; OpenCV pixel
       convention (integer (u, v) = pixel centres).
     dilate_px: radius in px of the disk the mask is dilated by (0: none).
-    mode: "convex" (default, fast, may grow the mask by <= the projected 0.2 mm hull tolerance)
-      or "exact" (every triangle; slower).
+    mode: "exact" (default) or "spans" (same pixels, slower; see `MaskRenderer`).
     Returns bool [*b, height, width]: True where the end-effector is.
     """
     return mask_renderer(embodiment, mode)(qpos, T_ee_cam, K, height, width, dilate_px)
