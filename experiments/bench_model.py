@@ -23,7 +23,8 @@ What is measured (per config / batch / mode):
   latency   `sample_actions` at batch 1 (bf16 params): median of --latency-iters calls, and
             the split prefix (ViT + VLM + KV cache) vs per-Euler-step cost from 1-step vs
             N-step runs. Goal <= 100 ms (openpi reports ~388 ms on an RTX 4090, 0.5-1 s end to
-            end). Note: openpi's DROID policy runs 3 image slots (one all-zero, masked); ours 2.
+            end). openpi's DROID policy runs 3 image slots (the third all-zero and masked in the
+            backbone); ours has 2: pass --extra-cameras right_wrist to time 3 slots like openpi.
 
 Expected runtime: ~2-5 min per config on an H100 (mostly compiles).
 CPU smoke run (tiny shapes, proves the script runs; numbers meaningless):
@@ -66,6 +67,7 @@ class Args:
     warmup: int = 3  # untimed steps after compile
     mask_prob: float = 0.3  # wrist patch mask density
     peak_tflops: float = 989.0  # accelerator peak for MFU
+    extra_cameras: tuple[str, ...] = ()  # e.g. right_wrist: openpi DROID's 3rd (zero) image slot
     latency: bool = False  # also time sample_actions at batch 1
     latency_iters: int = 20
     seed: int = 0
@@ -221,6 +223,8 @@ def main(args: Args) -> None:
     base = get_config(args.config).replace(compute_dtype="bfloat16" if args.bf16 else "float32")
     if args.remat is not None:
         base = base.replace(remat=args.remat)
+    if args.extra_cameras:
+        base = base.replace(cameras=base.cameras + tuple(args.extra_cameras))
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}; config {base.name}: "
           f"{param_counts(nnx.eval_shape(lambda: Pi05(base, rngs=nnx.Rngs(params=jax.random.key(0)))))['total']:,} params, "
           f"prefix {base.prefix_len} tokens, H={base.action_horizon}, {base.compute_dtype}, remat={base.remat}", flush=True)  # fmt: skip

@@ -87,3 +87,16 @@ def test_small_and_tiny_sizes():
     tiny, small = (param_counts(_abstract(get_config(n)))["total"] for n in ("tiny", "small"))
     assert 1e6 < tiny < 2e7, tiny
     assert 1e8 < small < 5e8, small
+
+
+@pytest.mark.parametrize("name", ["tiny", "small", "pi05"])
+def test_every_config_traces_abstractly(name):
+    """compute_loss / sample_actions of every config trace to the right shapes (nothing allocated)."""
+    cfg = get_config(name)
+    graphdef, state = nnx.split(_abstract(cfg))
+    spec = cfg.inputs_spec(2)
+    rng = jax.ShapeDtypeStruct((), jax.random.key(0).dtype)
+    loss = jax.eval_shape(lambda s, r, b: nnx.merge(graphdef, s).compute_loss(r, b), state, rng, spec)
+    act = jax.eval_shape(lambda s, r, o: nnx.merge(graphdef, s).sample_actions(r, o), state, rng, spec.observation)
+    assert loss.shape == () and loss.dtype == np.float32
+    assert act.shape == (2, cfg.action_horizon, cfg.action_dim) and act.dtype == np.float32
