@@ -46,7 +46,6 @@ from typing import Literal  # noqa: E402
 import cloak_jax  # noqa: E402,F401  (XLA flags before jax starts)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 import optax  # noqa: E402
 import tyro  # noqa: E402
 from flax import nnx  # noqa: E402

@@ -169,7 +169,9 @@ class ModelConfig:
         n, px = self.vit.num_patches, self.vit.image_size
         images = {c: rs.uniform(-1, 1, (batch_size, px, px, 3)).astype(np.float32) for c in self.cameras}
         patch_masks = {
-            c: (rs.uniform(size=(batch_size, n)) < mask_prob) if c in self.masked_cameras else np.zeros((batch_size, n), bool)
+            c: (rs.uniform(size=(batch_size, n)) < mask_prob)
+            if c in self.masked_cameras
+            else np.zeros((batch_size, n), bool)
             for c in self.cameras
         }
         tok = PromptTokenizer(ByteTokenizer(), self.max_token_len, on_overflow="truncate")

@@ -198,7 +198,11 @@ class Pi05(nnx.Module):
     # ------------------------------------------------------------------ inference
 
     def prefix_cache(self, obs: Observation):
-        """Run the prefix once: (stacked KV cache [L, b, s0, k, h] x2, key_readable [b, s0], suffix positions [b, H])."""
+        """Run the prefix once.
+
+        Returns (stacked KV cache (k, v) [L, b, s0, kv heads, h], key_readable [b, s0], suffix
+        RoPE positions [b, H]).
+        """
         cfg = self.config
         check_observation(cfg, obs)
         prefix = self.embed_prefix(obs)

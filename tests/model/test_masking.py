@@ -198,3 +198,14 @@ def test_jitted_loss_traces_once(debug):
     for seed in range(3):
         loss(debug.state, jax.random.key(seed), debug.cfg.fake_batch(2, seed=seed))
     assert len(traces) == 1
+
+
+def test_invalid_camera_is_never_read(debug, batch):
+    """Camera-level validity (image_masks False) removes the whole camera from the keys."""
+    obs = batch.observation
+    off = dict(exterior=jnp.array([False, False]), wrist=jnp.array([True, True]))
+    b_off = _replace_obs(batch, image_masks=off)
+    ext = jnp.asarray(np.random.default_rng(4).uniform(-1, 1, obs.images["exterior"].shape), jnp.float32)
+    b_off2 = _replace_obs(b_off, images={**obs.images, "exterior": ext})
+    np.testing.assert_allclose(debug.loss(debug.state, RNG, b_off2), debug.loss(debug.state, RNG, b_off), rtol=0, atol=1e-6)
+    assert abs(float(debug.loss(debug.state, RNG, b_off)) - float(debug.loss(debug.state, RNG, batch))) > 1e-6
