@@ -57,6 +57,8 @@ def check_observation(cfg: ModelConfig, obs: Observation) -> None:
     for c in cfg.cameras:
         if obs.images[c].shape != (b, px, px, 3):
             raise ValueError(f"image {c!r} has shape {obs.images[c].shape}, expected {(b, px, px, 3)} (resize first)")
+        if not jnp.issubdtype(obs.images[c].dtype, jnp.floating):
+            raise ValueError(f"image {c!r} has dtype {obs.images[c].dtype}; expected float in [-1, 1] (x / 127.5 - 1)")
     need = cfg.masked_cameras if cfg.mask_patches else ()
     for c in need:
         if c not in obs.patch_masks:

@@ -25,6 +25,13 @@ def test_image_of_wrong_size(debug):
         debug.sample(debug.state, jax.random.key(0), bad)
 
 
+def test_uint8_image_is_rejected(debug):
+    obs = debug.cfg.fake_batch(2).observation
+    bad = _obs(debug, images={**obs.images, "exterior": jnp.zeros((2, 224, 224, 3), jnp.uint8)})
+    with pytest.raises(ValueError, match="expected float in"):
+        debug.sample(debug.state, jax.random.key(0), bad)
+
+
 def test_patch_mask_of_wrong_length(debug):
     obs = debug.cfg.fake_batch(2).observation
     bad = _obs(debug, patch_masks={**obs.patch_masks, "wrist": jnp.zeros((2, 196), bool)})
