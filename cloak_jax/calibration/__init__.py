@@ -1,0 +1,29 @@
+"""Silhouette Calibration: per-episode wrist-camera extrinsics from the episode's own frames.
+
+Public entry points: `calibrate_episode`, `calibrate_episodes`, `flag_outliers`,
+`pseudo_gt_mask`, `Crop`, `CalibrationOptions`, `CalibrationResult`; synthetic ground-truth
+episodes in `cloak_jax.calibration.synthetic`.
+"""
+
+from cloak_jax.calibration.calibrate import (
+    CalibrationOptions,
+    CalibrationResult,
+    calibrate_episode,
+    calibrate_episodes,
+    flag_outliers,
+    pose_errors,
+    pose_from_params,
+)
+from cloak_jax.calibration.pseudo_gt import Crop, pseudo_gt_mask
+
+__all__ = [
+    "CalibrationOptions",
+    "CalibrationResult",
+    "Crop",
+    "calibrate_episode",
+    "calibrate_episodes",
+    "flag_outliers",
+    "pose_errors",
+    "pose_from_params",
+    "pseudo_gt_mask",
+]

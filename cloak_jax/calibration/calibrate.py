@@ -1,0 +1,307 @@
+"""Silhouette Calibration (supplement, Alg. 1): per-episode wrist-camera pose `T_ee_cam`.
+
+    T* = argmin_T  1 - IoU(M(T), M_gt)   inside the crop,
+
+M_gt from `pseudo_gt.pseudo_gt_mask`, M(T) our rasterized mask of the source gripper at its open
+state (g = 0) seen from candidate pose T, minimised by Nelder–Mead (`cloak_jax.nelder_mead`)
+from the dataset's mean pose T^0.
+
+Pose parameterisation (6 numbers, chosen so one simplex scale fits all axes):
+  x = (dt_x, dt_y, dt_z in mm, rotation vector in deg), T(x) = [exp(x_rot) R0 | t0 + dt],
+i.e. a translation of the camera in the EE frame and a rotation about the camera centre with
+axes in the EE frame. The initial simplex steps are 4 mm and 2 deg.
+
+Batch over episodes: `calibrate_episodes` runs one batch-native Nelder–Mead over all episodes in
+lock-step; the episode axis is sharded across all local devices with `shard_map`, so the same
+call runs on a laptop CPU and on every GPU of a host. Multi-host: call
+`jax.distributed.initialize()` first and give each process its own episode shard (the mesh then
+spans `jax.devices()`); results come back per process.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec as P
+from jaxtyping import Array, Float
+
+from cloak_jax import transforms as tf
+from cloak_jax.calibration.pseudo_gt import Crop, pseudo_gt_mask
+from cloak_jax.nelder_mead import nelder_mead_batch
+from cloak_jax.robots import Embodiment
+
+try:  # jax >= 0.7
+    from jax import shard_map as _shard_map
+except ImportError:  # pragma: no cover
+    from jax.experimental.shard_map import shard_map as _shard_map
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationOptions:
+    crop: Crop | None = None  # region where the gripper always appears; None: DROID default
+    tau_open: float = 0.1  # frames with g < tau_open count as open (g = 0 is open)
+    max_iter: int = 300  # Nelder–Mead iterations (2 loss evaluations each, +6 per shrink)
+    step_mm: float = 4.0  # initial simplex step, translation (mm)
+    step_deg: float = 2.0  # initial simplex step, rotation (deg)
+    xatol: float = 0.05  # stop when the simplex spans <= 0.05 mm / 0.05 deg ...
+    fatol: float = 1e-4  # ... and its losses differ by <= 1e-4 (one pixel of IoU at ~1e4 px)
+    supersample: int = 1  # render at s x resolution and average-pool: fractional coverage (soft IoU)
+    min_open_frames: int = 3  # fewer open frames: flagged, not calibrated
+    restarts: int = 2  # re-run Nelder–Mead from its result with a fresh simplex (escapes stalls)
+
+    def crop_for(self, height: int, width: int) -> Crop:
+        crop = self.crop or Crop.fraction(height, width, top=0.6, left=0.25)
+        crop.check(height, width)
+        return crop
+
+
+@dataclasses.dataclass
+class CalibrationResult:
+    T_ee_cam: np.ndarray  # [4, 4] calibrated pose (the initial pose when not calibrated)
+    loss: float  # final 1 - IoU inside the crop
+    converged: bool
+    n_iter: int
+    n_evals: int
+    n_open_frames: int
+    status: str  # "ok" or the reason the episode was not calibrated
+    outlier: bool = False  # set by `flag_outliers`
+
+    def row(self) -> dict:
+        """One table row: pose as xyz + quat_wxyz, loss, iterations, convergence, flags."""
+        return dict(
+            xyz=self.T_ee_cam[:3, 3].round(6).tolist(),
+            quat_wxyz=tf.matrix_to_quat_wxyz(self.T_ee_cam[:3, :3]).round(7).tolist(),
+            loss=float(self.loss), n_iter=int(self.n_iter), n_evals=int(self.n_evals),
+            converged=bool(self.converged), n_open_frames=int(self.n_open_frames),
+            status=self.status, outlier=bool(self.outlier),
+        )
+
+
+# ----------------------------------------------------------------------------- pose parameterisation
+
+
+def rotvec_to_matrix(w: Float[Array, "*b 3"]) -> Float[Array, "*b 3 3"]:
+    """Rodrigues' formula (rad), stable at zero."""
+    theta2 = jnp.sum(w * w, axis=-1)[..., None, None]
+    theta = jnp.sqrt(jnp.maximum(theta2, 1e-24))
+    Kx = jnp.zeros(w.shape[:-1] + (3, 3), w.dtype)
+    Kx = Kx.at[..., 0, 1].set(-w[..., 2]).at[..., 0, 2].set(w[..., 1]).at[..., 1, 0].set(w[..., 2])
+    Kx = Kx.at[..., 1, 2].set(-w[..., 0]).at[..., 2, 0].set(-w[..., 1]).at[..., 2, 1].set(w[..., 0])
+    small = theta2 < 1e-12
+    a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
+    b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / theta2)
+    return jnp.eye(3, dtype=w.dtype) + a * Kx + b * (Kx @ Kx)
+
+
+def pose_from_params(x: Float[Array, "*b 6"], T0: Float[Array, "*b 4 4"]) -> Float[Array, "*b 4 4"]:
+    """T(x) = [exp(rot) R0 | t0 + dt]; x = (mm, mm, mm, deg, deg, deg)."""
+    R = rotvec_to_matrix(jnp.deg2rad(x[..., 3:])) @ T0[..., :3, :3]
+    t = T0[..., :3, 3] + x[..., :3] * 1e-3
+    top = jnp.concatenate([R, t[..., None]], axis=-1)
+    bottom = jnp.broadcast_to(jnp.array([0, 0, 0, 1], T0.dtype), top.shape[:-2] + (1, 4))
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+def pose_errors(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translation distance (m) and geodesic rotation angle (deg) between pose stacks [..., 4, 4]."""
+    T_a, T_b = np.asarray(T_a, np.float64), np.asarray(T_b, np.float64)
+    dt = np.linalg.norm(T_a[..., :3, 3] - T_b[..., :3, 3], axis=-1)
+    R = np.einsum("...ji,...jk->...ik", T_a[..., :3, :3], T_b[..., :3, :3])
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)
+    # arcsin-based form is stable for small angles; use it below 0.5 rad
+    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    ang = np.where(cos > 0.9, np.arcsin(np.clip(np.linalg.norm(skew, axis=-1) / 2, 0, 1)), np.arccos(cos))
+    return dt, np.rad2deg(ang)
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def iou_in_crop(pred: Float[Array, "*b h w"], gt: Array, crop_mask: Array) -> Float[Array, "*b"]:
+    """(soft) IoU of pred (bool or fractional coverage) with a boolean gt, inside the crop."""
+    p = pred.astype(jnp.float32) * crop_mask
+    g = gt.astype(jnp.float32) * crop_mask
+    inter = jnp.sum(jnp.minimum(p, g), axis=(-2, -1))
+    union = jnp.sum(jnp.maximum(p, g), axis=(-2, -1))
+    return jnp.where(union > 0, inter / jnp.maximum(union, 1e-9), 0.0)
+
+
+def _coverage(renderer, qpos, T, K, height, width, s: int):
+    """Mask as fractional coverage: render at s x and average-pool (s = 1: the boolean mask)."""
+    if s == 1:
+        return renderer.render(qpos, T, K, height, width).astype(jnp.float32)
+    S = jnp.diag(jnp.array([s, s, 1.0], K.dtype))
+    # pixel-centre convention: u -> (u + 0.5) s - 0.5
+    Ks = S @ K
+    Ks = Ks.at[..., 0, 2].add(0.5 * (s - 1)).at[..., 1, 2].add(0.5 * (s - 1))
+    hi = renderer.render(qpos, T, Ks, height * s, width * s).astype(jnp.float32)
+    return hi.reshape(hi.shape[:-2] + (height, s, width, s)).mean(axis=(-3, -1))
+
+
+# ----------------------------------------------------------------------------- the batched solve
+
+
+def _solve_shard(renderer, q_open, T0, K, gt, crop_mask, *, height, width, opts: CalibrationOptions):
+    """Nelder–Mead for a shard of episodes: T0 [E, 4, 4], K [E, 3, 3], gt [E, H, W]."""
+    E = T0.shape[0]
+
+    def loss(x):  # [E, 6] -> [E]
+        T = pose_from_params(x, T0)
+        cov = _coverage(renderer, jnp.broadcast_to(q_open, (E,) + q_open.shape), T, K, height, width,
+                        opts.supersample)
+        return 1.0 - iou_in_crop(cov, gt, crop_mask)
+
+    step = jnp.array([opts.step_mm] * 3 + [opts.step_deg] * 3, jnp.float32)
+    x = jnp.zeros((E, 6), jnp.float32)
+    n_iter = n_evals = 0
+    for r in range(1 + opts.restarts):
+        # each restart: a fresh simplex around the best point so far, half the previous size
+        res = nelder_mead_batch(loss, x, step * 0.5**r, opts.max_iter, opts.xatol, opts.fatol)
+        x, n_iter, n_evals = res.x, n_iter + res.n_iter, n_evals + res.n_evals
+    return pose_from_params(x, T0), res.fun, res.converged, n_iter, n_evals
+
+
+def calibrate_episodes(
+    embodiment: Embodiment,
+    episodes: Sequence[tuple],
+    K,
+    T_ee_cam_init,
+    options: CalibrationOptions | None = None,
+    masks=None,
+    **kw,
+) -> list[CalibrationResult]:
+    """Calibrate many episodes in one batched, device-sharded solve.
+
+    episodes: sequence of (frames [N_i, H, W, 3] uint8, gripper [N_i]) of any lengths N_i.
+    K: [3, 3] or one per episode [E, 3, 3]; T_ee_cam_init: [4, 4] or [E, 4, 4].
+    masks: optional [E, H, W] bool target masks to fit instead of the pseudo-ground truth (e.g.
+      from a segmentation model, or the true masks in a test of the optimiser alone).
+    A bad episode (mismatched lengths, too few open frames, an empty pseudo-GT such as all-black
+    frames) is flagged in its result's `status` and never stops the batch.
+    """
+    opts = dataclasses.replace(options or CalibrationOptions(), **kw)
+    E = len(episodes)
+    if E == 0:
+        return []
+    shapes = {np.asarray(f).shape[1:] for f, _ in episodes}
+    if len(shapes) != 1:
+        raise ValueError(f"all episodes must share one frame size [H, W, 3]; got {sorted(shapes)}")
+    (H, W, C), = shapes
+    if C != 3:
+        raise ValueError(f"frames must be [N, H, W, 3] RGB uint8, got trailing shape {(H, W, C)}")
+    crop = opts.crop_for(H, W)
+    K = np.broadcast_to(np.asarray(K, np.float64), (E, 3, 3)).copy()
+    T0 = np.broadcast_to(np.asarray(T_ee_cam_init, np.float64), (E, 4, 4)).copy()
+    from cloak_jax.raster import check_intrinsics, check_rigid, mask_renderer
+
+    check_rigid(T0, "T_ee_cam_init")
+    for k in K:
+        check_intrinsics(k, H, W)
+
+    # Host-side validation per episode, then pad to a common length with a validity mask.
+    status = ["ok"] * E
+    n_max = max(len(f) for f, _ in episodes)
+    frames = np.zeros((E, n_max, H, W, 3), np.uint8)
+    grip = np.ones((E, n_max), np.float32)
+    valid = np.zeros((E, n_max), bool)
+    for i, (f, g) in enumerate(episodes):
+        f, g = np.asarray(f), np.asarray(g, np.float32).reshape(-1)
+        if len(f) != len(g):
+            status[i] = f"frames ({len(f)}) and gripper ({len(g)}) have different lengths"
+            continue
+        if f.dtype != np.uint8:
+            status[i] = f"frames must be uint8, got {f.dtype}"
+            continue
+        if not np.all(np.isfinite(g)):
+            status[i] = "gripper has NaN or inf"
+            continue
+        frames[i, : len(f)], grip[i, : len(g)], valid[i, : len(f)] = f, g, True
+
+    gt, n_open = jax.jit(jax.vmap(functools.partial(pseudo_gt_mask, crop=crop, tau_open=opts.tau_open)))(
+        jnp.asarray(frames), jnp.asarray(grip), jnp.asarray(valid))
+    gt, n_open = np.asarray(gt), np.asarray(n_open)
+    if masks is not None:
+        masks = np.asarray(masks, bool)
+        if masks.shape != (E, H, W):
+            raise ValueError(f"masks must be [E, H, W] = {(E, H, W)}, got {masks.shape}")
+        gt = masks & np.asarray(crop.as_mask(H, W))
+    for i in range(E):
+        if status[i] != "ok":
+            continue
+        if n_open[i] < opts.min_open_frames:
+            status[i] = f"only {n_open[i]} open frames (g < {opts.tau_open}); need {opts.min_open_frames}"
+        elif not gt[i].any():
+            status[i] = "empty pseudo-ground-truth mask (uniform frames, e.g. all black)"
+    ok = np.array([s == "ok" for s in status])
+
+    results = [CalibrationResult(T0[i], 1.0, False, 0, 0, int(n_open[i]), status[i]) for i in range(E)]
+    if not ok.any():
+        return results
+    idx = np.flatnonzero(ok)
+    renderer = mask_renderer(embodiment)
+    q_open = jnp.asarray(embodiment.qpos(embodiment.arm_home(), 0.0), jnp.float32)
+    T_opt, loss, conv, n_iter, n_evals = _sharded_solve(
+        renderer, q_open, T0[idx], K[idx], gt[idx], crop.as_mask(H, W), H, W, opts)
+    for j, i in enumerate(idx):
+        results[i] = CalibrationResult(np.asarray(T_opt[j], np.float64), float(loss[j]), bool(conv[j]),
+                                       int(n_iter[j]), int(n_evals[j]), int(n_open[i]), "ok")
+    return results
+
+
+def _sharded_solve(renderer, q_open, T0, K, gt, crop_mask, H, W, opts):
+    """Shard the episode axis over all local devices (padding to a multiple of their count)."""
+    devices = np.array(jax.local_devices())
+    nd = len(devices)
+    E = len(T0)
+    pad = (-E) % nd
+    if pad:  # repeat the last episode; its duplicate results are dropped
+        T0, K, gt = (np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in (T0, K, gt))
+    mesh = Mesh(devices, ("episodes",))
+    solve = functools.partial(_solve_shard, renderer, height=H, width=W, opts=opts)
+    fn = jax.jit(_shard_map(
+        lambda q, t, k, g, c: solve(q, t, k, g, c), mesh=mesh,
+        in_specs=(P(), P("episodes"), P("episodes"), P("episodes"), P()),
+        out_specs=(P("episodes"),) * 5, check_vma=False))
+    out = fn(q_open, jnp.asarray(T0, jnp.float32), jnp.asarray(K, jnp.float32), jnp.asarray(gt),
+             jnp.asarray(crop_mask))
+    return [np.asarray(o)[:E] for o in out]
+
+
+def calibrate_episode(
+    embodiment: Embodiment, frames, gripper, K, T_ee_cam_init, **options
+) -> CalibrationResult:
+    """Calibrate one episode (frames [N, H, W, 3] uint8, gripper [N], 0 = open). See module doc.
+
+    Raises ValueError for inputs that make the episode meaningless (mismatched lengths, no open
+    frames, empty pseudo-GT); `calibrate_episodes` flags those instead.
+    """
+    frames, gripper = np.asarray(frames), np.asarray(gripper)
+    if frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"frames must be [N, H, W, 3] uint8, got shape {frames.shape}")
+    if len(frames) != len(gripper.reshape(-1)):
+        raise ValueError(f"frames ({len(frames)}) and gripper ({gripper.size}) must have the same length")
+    res = calibrate_episodes(embodiment, [(frames, gripper)], K, T_ee_cam_init, **options)[0]
+    if res.status != "ok":
+        raise ValueError(f"episode not calibrated: {res.status}")
+    return res
+
+
+def flag_outliers(results: list[CalibrationResult], T_ref, fraction: float = 0.01) -> dict:
+    """Flag the calibrated episodes furthest from T_ref (the initial pose) in translation or in
+    geodesic rotation: those above the (1 - fraction) quantile of either. Returns the counts."""
+    ok = [r for r in results if r.status == "ok"]
+    if not ok:
+        return dict(calibrated=0, outliers=0, translation_threshold_m=None, rotation_threshold_deg=None)
+    T = np.stack([r.T_ee_cam for r in ok])
+    dt, dr = pose_errors(T, np.broadcast_to(np.asarray(T_ref), T.shape))
+    qt, qr = np.quantile(dt, 1 - fraction), np.quantile(dr, 1 - fraction)
+    for r, a, b in zip(ok, dt, dr):
+        r.outlier = bool(a > qt or b > qr)
+    n_out = sum(r.outlier for r in ok)
+    return dict(calibrated=len(ok), outliers=int(n_out), translation_threshold_m=float(qt),
+                rotation_threshold_deg=float(qr))

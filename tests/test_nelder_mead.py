@@ -1,0 +1,63 @@
+"""Nelder–Mead: Rosenbrock and shifted quadratics in 2-6 dimensions, jitted and vmapped."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cloak_jax.nelder_mead import nelder_mead, nelder_mead_batch
+
+
+def rosenbrock(x):
+    return jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2)
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_rosenbrock_minimum(n):
+    run = jax.jit(lambda x0: nelder_mead(rosenbrock, x0, step=0.5, max_iter=4000, xatol=1e-7, fatol=1e-12))
+    res = run(jnp.full(n, -1.0) if n == 2 else jnp.zeros(n))
+    assert bool(res.converged)
+    # documented tolerance: the minimiser (1, ..., 1) within 1e-3, f within 1e-6 (float32)
+    np.testing.assert_allclose(np.asarray(res.x), np.ones(n), atol=1e-3)
+    assert float(res.fun) < 1e-6
+
+
+@pytest.mark.parametrize("n", [2, 4, 6])
+def test_shifted_quadratics_under_vmap(n):
+    rng = np.random.default_rng(n)
+    centers = jnp.asarray(rng.uniform(-2, 2, size=(8, n)), jnp.float32)
+    scales = jnp.asarray(rng.uniform(0.5, 3, size=(8, n)), jnp.float32)
+
+    def solve(c, s):
+        return nelder_mead(lambda x: jnp.sum(s * (x - c) ** 2), jnp.zeros(n), step=0.5, max_iter=2000,
+                           xatol=1e-5, fatol=1e-10)
+
+    res = jax.jit(jax.vmap(solve))(centers, scales)
+    assert res.x.shape == (8, n)
+    assert bool(jnp.all(res.converged))
+    np.testing.assert_allclose(np.asarray(res.x), np.asarray(centers), atol=1e-3)
+    # problems converge at their own pace
+    assert len(set(np.asarray(res.n_iter).tolist())) > 1
+
+
+def test_batch_native_matches_single_problem():
+    c = jnp.asarray([[0.3, -1.2, 2.0], [1.0, 0.0, -0.5]])
+    f_batch = lambda xs: jnp.sum((xs - c) ** 2, axis=-1)  # noqa: E731
+    res_b = jax.jit(lambda x0: nelder_mead_batch(f_batch, x0, step=0.4, max_iter=500))(jnp.zeros((2, 3)))
+    for i in range(2):
+        r = nelder_mead(lambda x: jnp.sum((x - c[i]) ** 2), jnp.zeros(3), step=0.4, max_iter=500)
+        np.testing.assert_allclose(np.asarray(res_b.x[i]), np.asarray(r.x), atol=1e-6)
+        assert int(res_b.n_evals[i]) == int(r.n_evals)
+
+
+def test_max_iter_bounds_work_and_flags_unconverged():
+    res = jax.jit(lambda x0: nelder_mead(rosenbrock, x0, max_iter=5))(jnp.zeros(4))
+    assert int(res.n_iter) == 5 and not bool(res.converged)
+    assert np.isfinite(float(res.fun))
+
+
+def test_piecewise_constant_objective_stays_finite():
+    # a plateau landscape like 1 - IoU of binary masks: must terminate, finite, improve
+    f = lambda x: jnp.floor(jnp.sum((x - 1.0) ** 2) * 20.0) / 20.0  # noqa: E731
+    res = jax.jit(lambda x0: nelder_mead(f, x0, step=0.3, max_iter=300))(jnp.zeros(3))
+    assert float(res.fun) <= 0.05
