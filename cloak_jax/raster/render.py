@@ -2,12 +2,11 @@
 
 The camera is rigid on the body `wrist_camera.body`, so only the pose of each mask geom *in that
 body's frame* matters: it depends on the gripper joints alone, never on the arm. We run MJX
-kinematics on the full qpos and take relative poses T_body_geom = T_world_body^-1 T_world_geom
-(the arm cancels), then T_cam_geom = T_ee_cam^-1 T_body_geom, and rasterize (`kernel.py`).
+kinematics (`cloak_jax.kinematics.fk`) on the full qpos and take relative poses
+T_body_geom = T_world_body^-1 T_world_geom (the arm cancels), then T_cam_geom = T_ee_cam^-1 T_body_geom, and rasterize (`kernel.py`).
 
 Host wrapper + jitted core: `MaskRenderer` resolves names, prepares meshes once (`mesh.py`) and
-validates inputs in numpy; `_render_batch` is the jitted core, the one place that vmaps the
-single-image kernel `_render_one`.
+validates inputs in numpy; `_render_batch` is the jitted core and the one place that batches.
 
 Batching convention: qpos [*b, nq]; T_ee_cam [*b, 4, 4] or [4, 4] (one camera for all states);
 K [*b, 3, 3] or [3, 3]. Output bool [*b, height, width].
@@ -26,6 +25,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 from mujoco import mjx
 
+from cloak_jax import kinematics
 from cloak_jax.raster import kernel, mesh, winding
 
 MODES = ("exact", "spans")
@@ -51,14 +51,12 @@ _FIELDS = ["verts", "vert_geom", "faces", "edge_verts", "inc_face", "inc_sign", 
 jax.tree_util.register_dataclass(_Geometry, data_fields=_FIELDS, meta_fields=[])
 
 
-def _render_one(geo: _Geometry, mjx_model, qpos, T_ee_cam, K, znear, *, body_id: int,
-                height: int, width: int, dilate_px: int, mode: str, budget: int,
-                cull_back: bool):
-    """Mask [h, w] and crossing overflow of one state for one camera (qpos [nq], T [4, 4])."""
+def _geom_poses_cam(geo: _Geometry, mjx_model, qpos, T_ee_cam, *, body_id: int):
+    """(R_cam_geom [g, 3, 3], p_cam_geom [g, 3]) of one state (qpos [nq]) and camera (T [4, 4])."""
     if mjx_model is None:  # no degrees of freedom: the poses were computed once on the host
         R_wb, p_wb, R_wg, p_wg = geo.static_poses
     else:
-        d = mjx.kinematics(mjx_model, mjx.make_data(mjx_model).replace(qpos=qpos))
+        d = kinematics.fk(mjx_model, qpos)
         R_wb, p_wb = d.xmat[body_id], d.xpos[body_id]
         R_wg, p_wg = d.geom_xmat[geo.geom_ids], d.geom_xpos[geo.geom_ids]  # [g, 3, 3], [g, 3]
     # T_cam_geom = T_ee_cam^-1 T_world_body^-1 T_world_geom, with ee = the camera's body. The
@@ -67,20 +65,22 @@ def _render_one(geo: _Geometry, mjx_model, qpos, T_ee_cam, K, znear, *, body_id:
     R_cw = R_ec.T @ R_wb.T  # world -> camera rotation
     R_cg = jnp.einsum("ij,gjk->gik", R_cw, R_wg)  # [g, 3, 3]
     p_cg = (p_wg - p_wb) @ R_wb @ R_ec - p_ec @ R_ec  # = R_ec^T (R_wb^T (p_wg - p_wb) - p_ec)
-    # Per-vertex transform written elementwise (a batched 3x3 matvec is slow on XLA:CPU).
-    A = jnp.concatenate([R_cg.reshape(-1, 9), p_cg], axis=1)[geo.vert_geom]  # [v, 12]
-    x, y, z = geo.verts[:, 0:1], geo.verts[:, 1:2], geo.verts[:, 2:3]
-    v_cam = A[:, 0:9:3] * x + A[:, 1:9:3] * y + A[:, 2:9:3] * z + A[:, 9:12]
-    if mode == "exact":
-        m, overflow = winding.winding_mask(
-            v_cam, geo.faces, geo.edge_verts, geo.inc_face, geo.inc_sign, geo.face_edges, K,
-            height, width, znear, budget)
-    else:  # "spans": every triangle on every row; no budget, slow
-        tris = v_cam[geo.faces][:, None]  # [t, 1 triangle per piece, 3, 3]
-        valid = jnp.ones(tris.shape[:2], bool)
-        lo, hi = kernel.piece_row_spans(tris, valid, K, height, width, znear, cull_back)
-        m, overflow = kernel.paint_scatter(lo, hi, width), jnp.int32(0)
-    return kernel.dilate(m, dilate_px), overflow
+    return R_cg, p_cg
+
+
+def _verts_cam(geo: _Geometry, R_cg, p_cg):
+    """Camera-frame vertices [v, 3, b] from geom poses R_cg [b, g, 3, 3], p_cg [b, g, 3].
+
+    Batch minor (see winding.py): each vertex gathers its geom's pose as contiguous b-vectors.
+    Written elementwise, not as a batched 3x3 matvec (slow on XLA:CPU).
+    """
+    n, g = p_cg.shape[:2]
+    A = jnp.concatenate([R_cg.reshape(n, g, 9), p_cg], axis=2).transpose(1, 2, 0)  # [g, 12, b]
+    A = A[geo.vert_geom]  # [v, 12, b]
+    x, y, z = (geo.verts[:, i, None] for i in range(3))  # [v, 1]
+    cols = [A[:, 3 * i] * x + A[:, 3 * i + 1] * y + A[:, 3 * i + 2] * z + A[:, 9 + i]
+            for i in range(3)]
+    return jnp.stack(cols, axis=1)  # [v, 3, b]
 
 
 @functools.partial(jax.jit, static_argnames=(
@@ -88,11 +88,32 @@ def _render_one(geo: _Geometry, mjx_model, qpos, T_ee_cam, K, znear, *, body_id:
     "K_batched"))
 def _render_batch(geo, mjx_model, qpos, T_ee_cam, K, znear, *, body_id, height, width,
                   dilate_px, mode, budget, cull_back, cam_batched, K_batched):
-    """Jitted core: qpos [n, nq], T_ee_cam [n|-, 4, 4], K [n|-, 3, 3] -> bool [n, h, w], [n]."""
-    one = functools.partial(_render_one, body_id=body_id, height=height, width=width,
-                            dilate_px=dilate_px, mode=mode, budget=budget, cull_back=cull_back)
-    in_axes = (None, None, 0, 0 if cam_batched else None, 0 if K_batched else None, None)
-    return jax.vmap(one, in_axes=in_axes)(geo, mjx_model, qpos, T_ee_cam, K, znear)
+    """Jitted core: qpos [n, nq], T_ee_cam [n|-, 4, 4], K [n|-, 3, 3] -> bool [n, h, w], [n].
+
+    The one place that batches: FK and geom poses are vmapped per image; the rasterizers then
+    take the whole batch (`winding.winding_masks`, batch minor) or vmap one image ("spans").
+    """
+    n = qpos.shape[0]
+    poses = functools.partial(_geom_poses_cam, body_id=body_id)
+    R_cg, p_cg = jax.vmap(poses, in_axes=(None, None, 0, 0 if cam_batched else None))(
+        geo, mjx_model, qpos, T_ee_cam)
+    v_cam = _verts_cam(geo, R_cg, p_cg)  # [v, 3, n]
+    K_n = K if K_batched else jnp.broadcast_to(K, (n, 3, 3))
+    if mode == "exact":
+        masks, overflow = winding.winding_masks(
+            v_cam, geo.faces, geo.edge_verts, geo.inc_face, geo.inc_sign, geo.face_edges,
+            K_n.transpose(1, 2, 0), height, width, znear, budget)
+    else:  # "spans": every triangle on every row; no budget, slow
+
+        def spans_one(v, K1):  # v [v, 3], K1 [3, 3]
+            tris = v[geo.faces][:, None]  # [t, 1 triangle per piece, 3, 3]
+            valid = jnp.ones(tris.shape[:2], bool)
+            lo, hi = kernel.piece_row_spans(tris, valid, K1, height, width, znear, cull_back)
+            return kernel.paint_scatter(lo, hi, width)
+
+        masks = jax.vmap(spans_one)(v_cam.transpose(2, 0, 1), K_n)
+        overflow = jnp.zeros((n,), jnp.int32)
+    return jax.vmap(lambda m: kernel.dilate(m, dilate_px))(masks), overflow
 
 
 def _is_concrete(x) -> bool:
@@ -160,8 +181,8 @@ class MaskRenderer:
     """
 
     def __init__(self, mj_model: mujoco.MjModel, geom_ids, body, *, mode: str = "exact",
-                 budget: int | None = None, znear: float | None = None, cull_back: bool = True,
-                 mjx_model: Any = None):
+                 budget: int | None = None, budget_per_row: float = 16.0,
+                 znear: float | None = None, cull_back: bool = True, mjx_model: Any = None):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if mode == "exact" and not cull_back:
@@ -171,6 +192,7 @@ class MaskRenderer:
         self.mesh = mesh.prepare(mj_model, geom_ids)
         self.mode = mode
         self.budget = None if budget is None else int(budget)
+        self.budget_per_row = float(budget_per_row)
         self.znear = float(mj_model.vis.map.znear * mj_model.stat.extent if znear is None
                            else znear)
         self.cull_back = bool(cull_back)
@@ -191,6 +213,29 @@ class MaskRenderer:
             inc_face=jnp.asarray(msh.inc_face), inc_sign=jnp.asarray(msh.inc_sign),
             face_edges=jnp.asarray(msh.face_edges),
             geom_ids=jnp.asarray(msh.geom_ids, dtype=jnp.int32), static_poses=static_poses)
+
+    def budget_for(self, height: int) -> int:
+        """Crossing slots per image: `budget` if given, else budget_per_row * height (x256)."""
+        if self.budget is not None:
+            return self.budget
+        return int(np.ceil(self.budget_per_row * height / 256.0)) * 256
+
+    def calibrate_budget(self, qpos, T_ee_cam, K, height: int, width: int,
+                         safety: float = 2.0) -> float:
+        """Set `budget_per_row` to `safety` x the most crossings per row these views need.
+
+        Crossings grow linearly with the image height for a fixed view, so a per-row budget
+        measured at one size carries over to others.
+        """
+        saved = self.budget
+        self.budget = 1  # everything but one crossing overflows: overflow + 1 = total
+        try:
+            _, overflow = self.render(qpos, T_ee_cam, K, height, width, return_overflow=True)
+        finally:
+            self.budget = saved
+        total = np.asarray(overflow) + 1
+        self.budget_per_row = max(16.0, safety * float(np.max(total)) / height)
+        return self.budget_per_row
 
     def __call__(self, qpos: Float[Array, "*b nq"], T_ee_cam: Float[Array, "*b 4 4"],
                  K: Float[Array, "*b 3 3"], height: int, width: int,
@@ -224,7 +269,7 @@ class MaskRenderer:
             check_intrinsics(np.asarray(K), height, width)
         n = int(np.prod(batch)) if batch else 1
         cam_b, K_b = T_ee_cam.ndim > 2, K.ndim > 2
-        budget = self.budget if self.budget is not None else 16 * height
+        budget = self.budget_for(height)
         masks, overflow = _render_batch(
             self.geometry, self.mjx_model, qpos.reshape(n, nq).astype(jnp.float32),
             (T_ee_cam.reshape(n, 4, 4) if cam_b else T_ee_cam).astype(jnp.float32),
@@ -240,14 +285,49 @@ _CACHE: dict[tuple, tuple[Any, MaskRenderer]] = {}
 
 
 def mask_renderer(embodiment, mode: str = "exact", **kwargs) -> MaskRenderer:
-    """The (cached) `MaskRenderer` of an embodiment's `ee_geoms` and wrist-camera body."""
+    """The (cached) `MaskRenderer` of an embodiment's `ee_geoms` and wrist-camera body.
+
+    On first use the crossing budget is calibrated (`MaskRenderer.calibrate_budget`, safety 2)
+    on 27 views: the nominal wrist camera moved by up to +-1 cm / +-5 deg at openings 0, 0.5, 1,
+    at DROID's 180 x 320.
+    """
     key = (id(embodiment), mode, tuple(sorted(kwargs.items())))
     hit = _CACHE.get(key)
     if hit is None or hit[0] is not embodiment:
         r = MaskRenderer(embodiment.mj_model, embodiment.ee_geoms, embodiment.wrist_camera.body,
                          mode=mode, mjx_model=getattr(embodiment, "mjx_model", None), **kwargs)
+        if mode == "exact" and "budget" not in kwargs and hasattr(embodiment, "qpos"):
+            r.calibrate_budget(*probe_views(embodiment), 180, 320)
         _CACHE[key] = hit = (embodiment, r)
     return hit[1]
+
+
+def probe_views(embodiment, n_cams: int = 9, openings=(0.0, 0.5, 1.0), seed: int = 0):
+    """(qpos [n, nq], T_ee_cam [n, 4, 4], K [3, 3] at 180 x 320): the nominal camera moved by
+    U[-1, 1] cm per axis and U[-5, 5] deg per rotation axis, at the given gripper openings."""
+    rng = np.random.default_rng(seed)
+    cam = embodiment.wrist_camera
+    T0 = np.asarray(cam.T_ee_cam, dtype=np.float64)
+    Ts = [T0] + [perturb(T0, rng) for _ in range(n_cams - 1)]
+    arm = np.asarray(embodiment.arm_home(), dtype=np.float64)
+    q = np.stack([np.asarray(embodiment.qpos(arm, g)) for g in openings for _ in Ts])
+    T = np.stack([T for _ in openings for T in Ts])
+    return q, T, np.asarray(cam.K(180, 320))
+
+
+def perturb(T_ee_cam: np.ndarray, rng: np.random.Generator, max_m: float = 0.01,
+            max_deg: float = 5.0) -> np.ndarray:
+    """T_ee_cam moved by t ~ U[-max_m, max_m]^3 and rotated (in its own frame) by the rotation
+    vector ~ U[-max_deg, max_deg]^3 deg."""
+    rv = np.deg2rad(rng.uniform(-max_deg, max_deg, 3))
+    angle = float(np.linalg.norm(rv))
+    axis = rv / max(angle, 1e-12)
+    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    R = np.eye(3) + np.sin(angle) * Kx + (1 - np.cos(angle)) * Kx @ Kx  # Rodrigues
+    T = np.array(T_ee_cam, dtype=np.float64)
+    T[:3, :3] = T[:3, :3] @ R
+    T[:3, 3] += rng.uniform(-max_m, max_m, 3)
+    return T
 
 
 def render_mask(embodiment, qpos: Float[Array, "*b nq"], T_ee_cam: Float[Array, "*b 4 4"],

@@ -25,8 +25,15 @@ Fixed shapes: the (segment, row) crossings are enumerated into a buffer of `budg
 crossings did not fit are filled entirely (conservative: never a hole, never a wrapped streak)
 and the count of dropped crossings is returned so callers can raise the budget.
 
+Layout, flagged because it breaks the "write it unbatched, vmap it" habit: the kernel takes the
+batch as the *last* (minor) axis, [v, 3, b]. Every stage gathers rows (a vertex, a face) from
+per-image arrays; with the batch minor each gather moves a contiguous b-vector, which XLA:CPU
+runs ~50x faster than the per-element gathers `vmap` produces (face determinants of the Franka +
+Robotiq: 0.0073 vs 0.39 ms per image, measured). Only the per-image difference-array scatter
+is vmapped, batch-major, where that is faster.
+
 Axis legend: v vertices, t triangles, e edges, m incident faces per edge (padded), s segments
-(e edges + t cut segments), k crossing slots (budget), h rows, w columns.
+(e edges + t cut segments), k crossing slots (budget), h rows, w columns, b images (minor).
 """
 
 from __future__ import annotations
@@ -36,110 +43,138 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 
-def winding_mask(
-    verts_cam: Float[Array, "v 3"],
+def winding_masks(
+    verts_cam: Float[Array, "v 3 b"],
     faces: Int[Array, "t 3"],
     edge_verts: Int[Array, "e 2"],
     inc_face: Int[Array, "e m"],
     inc_sign: Int[Array, "e m"],
     face_edges: Int[Array, "t 3"],
-    K: Float[Array, "3 3"],
+    K: Float[Array, "3 3 b"],
     height: int,
     width: int,
     znear: float | Float[Array, ""],
     budget: int,
-) -> tuple[Bool[Array, "h w"], Int[Array, ""]]:
-    """Mask [h, w] of the front-facing triangles, and the number of crossings that overflowed.
+) -> tuple[Bool[Array, "b h w"], Int[Array, " b"]]:
+    """Masks [b, h, w] of the front-facing triangles, and per image the crossings that overflowed.
 
-    verts_cam: vertex positions in the camera frame (OpenCV optical), m.
+    verts_cam: vertex positions in each camera's frame (OpenCV optical), m; batch minor.
     faces: counter-clockwise (seen from outside) vertex triples, MuJoCo's winding.
     edge_verts: unique undirected edges (low, high vertex index).
     inc_face, inc_sign: faces incident to each edge and +1 / -1 if that face runs the edge low ->
       high / high -> low; sign 0 pads. face_edges: edge id of face edge k (vertex k -> k + 1).
-    budget: crossing slots (static).
+    K: intrinsics per image (batch minor). budget: crossing slots per image (static).
     """
-    dtype = verts_cam.dtype
-    # 1. Faces: front-facing iff det < 0 in the right-handed OpenCV camera frame.
-    p = verts_cam[faces]  # [t, 3, 3]
-    det = jnp.sum(p[:, 0] * jnp.cross(p[:, 1], p[:, 2]), axis=-1)
-    front = det < 0
+    X, Y, Z = verts_cam[:, 0], verts_cam[:, 1], verts_cam[:, 2]  # [v, b]
+    dtype = X.dtype
+    fx, skew, cx = K[0, 0], K[0, 1], K[0, 2]  # [b]
+    fy, cy = K[1, 1], K[1, 2]
 
-    # 2. Edges: net weight, near-plane clipping, projection.
-    w_edge = jnp.sum(jnp.where(inc_sign != 0, front[inc_face], False) * inc_sign, axis=1)
-    a, b = verts_cam[edge_verts[:, 0]], verts_cam[edge_verts[:, 1]]
-    za, zb = a[:, 2], b[:, 2]
+    # 1. Faces: front-facing iff det(p0, p1, p2) < 0 in the right-handed OpenCV camera frame.
+    f0, f1, f2 = faces[:, 0], faces[:, 1], faces[:, 2]
+    ax, ay, az = X[f0], Y[f0], Z[f0]
+    bx, by, bz = X[f1], Y[f1], Z[f1]
+    qx, qy, qz = X[f2], Y[f2], Z[f2]
+    det = ax * (by * qz - bz * qy) + ay * (bz * qx - bx * qz) + az * (bx * qy - by * qx)
+    front = det < 0  # [t, b]
+
+    # 2. Edges: net weight (0 for edges between two front faces), clip to z >= znear, project.
+    w_edge = jnp.zeros(front.shape[:0] + (edge_verts.shape[0], front.shape[1]), jnp.int32)
+    for j in range(inc_face.shape[1]):
+        w_edge = w_edge + front[inc_face[:, j]] * inc_sign[:, j, None]
+    e0, e1 = edge_verts[:, 0], edge_verts[:, 1]
+    xa, ya, za = X[e0], Y[e0], Z[e0]
+    xb, yb, zb = X[e1], Y[e1], Z[e1]
     a_in, b_in = za >= znear, zb >= znear
     crosses = a_in != b_in
     t = jnp.where(crosses, (znear - za) / jnp.where(crosses, zb - za, 1.0), 0.0)
-    clip = a + t[:, None] * (b - a)  # on the near plane where the edge crosses it
+    clip_x, clip_y = xa + t * (xb - xa), ya + t * (yb - ya)  # on the near plane if it crosses
 
-    K = K.astype(dtype)
+    def project(x, y, z, ok):  # pixel coordinates of points with z >= znear (0 where not ok)
+        inv_z = 1.0 / jnp.where(ok, z, 1.0)
+        xn, yn = x * inv_z, y * inv_z
+        return (jnp.where(ok, fx * xn + skew * yn + cx, 0.0),
+                jnp.where(ok, fy * yn + cy, 0.0))
 
-    def project(x):  # [n, 3] points with z >= znear -> [n, 2] pixel coordinates
-        # Elementwise, not `x @ K.T`: a tiny batched matmul is slow on XLA:CPU.
-        inv_z = 1.0 / x[:, 2]
-        xn, yn = x[:, 0] * inv_z, x[:, 1] * inv_z
-        return jnp.stack([K[0, 0] * xn + K[0, 1] * yn + K[0, 2], K[1, 1] * yn + K[1, 2]], -1)
-
-    safe = lambda x, ok: jnp.where(ok[:, None], x, jnp.array([0.0, 0.0, 1.0], dtype))
-    clip2 = project(safe(clip, crosses))
-    a2 = jnp.where(a_in[:, None], project(safe(a, a_in)), clip2)
-    b2 = jnp.where(b_in[:, None], project(safe(b, b_in)), clip2)
+    cu, cv = project(clip_x, clip_y, jnp.full_like(za, znear), crosses)
+    au, av = project(xa, ya, za, a_in)
+    bu, bv = project(xb, yb, zb, b_in)
+    au, av = jnp.where(a_in, au, cu), jnp.where(a_in, av, cv)
+    bu, bv = jnp.where(b_in, bu, cu), jnp.where(b_in, bv, cv)
     edge_on = (a_in | b_in) & (w_edge != 0)
 
     # 3. Near-plane cut of each front face: from the clip point of the edge that leaves the
     # visible side to the clip point of the edge that enters it (the face's own direction).
-    v_in = verts_cam[:, 2] >= znear
-    fin = v_in[faces]  # [t, 3] vertex k visible
-    leaving = fin & ~jnp.roll(fin, -1, axis=1)  # edge k: vertex k visible, k + 1 not
-    entering = ~fin & jnp.roll(fin, -1, axis=1)
-    cut_on = front & jnp.any(leaving, axis=1) & jnp.any(entering, axis=1)
-    e_leave = jnp.take_along_axis(face_edges, jnp.argmax(leaving, axis=1)[:, None], 1)[:, 0]
-    e_enter = jnp.take_along_axis(face_edges, jnp.argmax(entering, axis=1)[:, None], 1)[:, 0]
+    v_in = Z >= znear
+    fin = [v_in[f0], v_in[f1], v_in[f2]]
+    leave = [fin[k] & ~fin[(k + 1) % 3] for k in range(3)]
+    enter = [~fin[k] & fin[(k + 1) % 3] for k in range(3)]
+    cut_on = front & (leave[0] | leave[1] | leave[2]) & (enter[0] | enter[1] | enter[2])
 
-    # Segments [s]: start, end (pixel coords), weight, active.
-    s0 = jnp.concatenate([a2, clip2[e_leave]])
-    s1 = jnp.concatenate([b2, clip2[e_enter]])
-    w = jnp.concatenate([w_edge, jnp.ones_like(e_leave)]).astype(jnp.int32)
+    def pick(flags, vals):  # the value of the (single) flagged edge of each face
+        return jnp.where(flags[0], vals[0], jnp.where(flags[1], vals[1], vals[2]))
+
+    ecu = [cu[face_edges[:, k]] for k in range(3)]
+    ecv = [cv[face_edges[:, k]] for k in range(3)]
+    su, sv = pick(leave, ecu), pick(leave, ecv)
+    tu, tv = pick(enter, ecu), pick(enter, ecv)
+
+    # Segments [s, b]: start (u0, v0), end (u1, v1), weight, active.
+    u0 = jnp.concatenate([au, su])
+    v0 = jnp.concatenate([av, sv])
+    u1 = jnp.concatenate([bu, tu])
+    v1 = jnp.concatenate([bv, tv])
+    w = jnp.concatenate([w_edge, cut_on.astype(jnp.int32)])
     on = jnp.concatenate([edge_on, cut_on])
-    s0 = jnp.where(on[:, None], s0, 0.0)
-    s1 = jnp.where(on[:, None], s1, 0.0)
 
     # 4. Rows crossed, half-open in y; clamped to the image.
-    y_lo, y_hi = jnp.minimum(s0[:, 1], s1[:, 1]), jnp.maximum(s0[:, 1], s1[:, 1])
-    r_first = jnp.ceil(jnp.clip(y_lo, -1.0, height)).astype(jnp.int32)
-    r_last = jnp.ceil(jnp.clip(y_hi, -1.0, height)).astype(jnp.int32) - 1
-    r_first, r_last = jnp.maximum(r_first, 0), jnp.minimum(r_last, height - 1)
+    y_lo, y_hi = jnp.minimum(v0, v1), jnp.maximum(v0, v1)
+    r_first = jnp.maximum(jnp.ceil(jnp.clip(y_lo, -1.0, height)).astype(jnp.int32), 0)
+    r_last = jnp.minimum(jnp.ceil(jnp.clip(y_hi, -1.0, height)).astype(jnp.int32) - 1,
+                         height - 1)
     count = jnp.where(on, jnp.maximum(r_last - r_first + 1, 0), 0)
-    end = jnp.cumsum(count)
+    end = jnp.cumsum(count, axis=0)  # [s, b]
     start = end - count
     total = end[-1]
 
-    # Enumerate crossings: slot k belongs to the segment whose [start, end) holds k.
-    n_seg = count.shape[0]
-    owner = jnp.zeros((budget,), jnp.int32).at[jnp.where(count > 0, start, budget)].max(
-        jnp.arange(n_seg, dtype=jnp.int32), mode="drop")
-    owner = jax.lax.cummax(owner, axis=0)
-    k = jnp.arange(budget, dtype=jnp.int32)
-    row = r_first[owner] + (k - start[owner])
-    live = k < total
-    x0, y0, x1, y1 = s0[owner, 0], s0[owner, 1], s1[owner, 0], s1[owner, 1]
-    rowf = row.astype(dtype)
-    x = x0 + (rowf - y0) * (x1 - x0) / jnp.where(y1 != y0, y1 - y0, 1.0)
-    col = jnp.ceil(jnp.clip(x, -1.0, width)).astype(jnp.int32)
-    col = jnp.clip(col, 0, width)  # column `width` is a sink: right of every pixel centre
-    sign = jnp.where(live, w[owner] * jnp.where(y1 > y0, 1, -1), 0).astype(jnp.int16)
-    # Column-major difference array, int16 (|winding| <= front layers): a running sum down
-    # axis 0 is ~3x faster on XLA:CPU than along the minor axis.
-    diff = jnp.zeros((width + 1, height), jnp.int16).at[col, row].add(sign, mode="drop")
-    mask = (jnp.cumsum(diff[:width], axis=0) != 0).T
+    # 5. Enumerate crossings: slot k belongs to the segment whose [start, end) holds k.
+    slots = jnp.arange(budget, dtype=jnp.int32)
+    owner = jax.vmap(lambda e: jnp.searchsorted(e, slots, side="right", method="scan"),
+                     in_axes=1, out_axes=1)(end)  # [k, b]
+    owner = jnp.minimum(owner, end.shape[0] - 1)
+    packed = jnp.stack([u0, v0, u1, v1, (r_first - start).astype(dtype),
+                        (w * jnp.where(v1 > v0, 1, -1)).astype(dtype)], axis=-1)  # [s, b, 6]
+    seg = jnp.take_along_axis(packed, owner[..., None], axis=0)  # [k, b, 6]
+    su0, sv0, su1, sv1, row_off, sign = (seg[..., i] for i in range(6))
+    row = slots[:, None] + row_off.astype(jnp.int32)  # r_first + (k - start)
+    live = slots[:, None] < total[None]
+    x = su0 + (row.astype(dtype) - sv0) * (su1 - su0) / jnp.where(sv1 != sv0, sv1 - sv0, 1.0)
+    col = jnp.clip(jnp.ceil(jnp.clip(x, -1.0, width)).astype(jnp.int32), 0, width)
+    sign = jnp.where(live, sign, 0.0).astype(jnp.int16)
 
-    # Overflow: rows of crossings beyond the budget are filled (conservative).
+    # 6. Difference array per image (column `width` is a sink right of every pixel centre);
+    # column-major int16 (|winding| <= front layers), running sum down axis 0.
+    def paint(col, row, sign):
+        diff = jnp.zeros((width + 1, height), jnp.int16).at[col, row].add(sign, mode="drop")
+        return (jnp.cumsum(diff[:width], axis=0) != 0).T
+
+    masks = jax.vmap(paint)(col.T, row.T, sign.T)  # [b, h, w]
+
+    # Overflow (rare): fill the rows whose crossings did not fit (conservative).
     overflow = jnp.maximum(total - budget, 0)
-    first_lost = r_first + jnp.maximum(budget - start, 0)  # first row not enumerated
-    lost = (end > budget) & (count > 0)
-    row_diff = jnp.zeros((height + 1,), jnp.int32)
-    row_diff = row_diff.at[jnp.where(lost, jnp.minimum(first_lost, height), height)].add(1)
-    row_diff = row_diff.at[jnp.where(lost, r_last + 1, height)].add(-1)
-    dirty = jnp.cumsum(row_diff)[:height] > 0
-    return mask | dirty[:, None], overflow
+
+    def fill_lost_rows(masks):
+        first_lost = r_first + jnp.maximum(budget - start, 0)
+        lost = (end > budget) & (count > 0)
+
+        def dirty_rows(first_lost, r_last, lost):
+            d = jnp.zeros((height + 1,), jnp.int32)
+            d = d.at[jnp.where(lost, jnp.minimum(first_lost, height), height)].add(1)
+            d = d.at[jnp.where(lost, r_last + 1, height)].add(-1)
+            return jnp.cumsum(d)[:height] > 0
+
+        dirty = jax.vmap(dirty_rows, in_axes=1)(first_lost, r_last, lost)  # [b, h]
+        return masks | dirty[:, :, None]
+
+    masks = jax.lax.cond(jnp.any(overflow > 0), fill_lost_rows, lambda m: m, masks)
+    return masks, overflow

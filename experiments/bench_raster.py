@@ -1,0 +1,199 @@
+"""Embodiment masks: speed (masks/s, ours vs MuJoCo's renderer) and exactness (IoU vs MuJoCo).
+
+    # speed, source gripper, 224 x 224 letterboxed DROID camera, batches 1 / 64 / 1024:
+    MUJOCO_GL=egl python experiments/bench_raster.py --what speed
+    # the same on a GPU (unchanged; add --no-mujoco if MuJoCo's EGL renderer is unavailable):
+    MUJOCO_GL=egl python experiments/bench_raster.py --what speed --batches 1 64 1024 16384
+    # exactness: >= 200 random openings and camera perturbations per embodiment:
+    MUJOCO_GL=egl python experiments/bench_raster.py --what iou --samples 200
+
+Speed: `render_mask`'s jitted core (`cloak_jax.raster.render._render_batch`: MJX FK + transform +
+rasterization, states and cameras batched) on the DROID wrist camera letterboxed to 224 x 224
+(intrinsics from `letterbox_intrinsics`), gripper g ~ U[0, 1], camera moved by +-1 cm / +-5 deg.
+Compile time is reported separately; timings are the min and median over repeats of one call,
+each ended by `block_until_ready`. Side by side, in the same run: `mujoco.Renderer` with
+segmentation on, per frame (mj_kinematics + update_scene + render + readback), (a) with the arm
+and other non-mask geoms hidden, as `MujocoMaskRenderer` renders the reference masks, and
+(b) the full embodiment scene, as anchors.md measured it.
+
+IoU: per embodiment, `--samples` states (arm at home, g ~ U[0, 1]) and cameras (nominal T_ee_cam
+moved by U[-1, 1] cm per axis, rotated by U[-5, 5] deg per axis) at DROID's 180 x 320, ours
+(undilated, exact mode) vs `MujocoMaskRenderer` with the same geoms, camera, intrinsics and near
+plane. IoU of two empty masks counts as 1 (reported separately).
+
+Expected on the project's 2-core CPU (shared, noisy): see docs/benchmarks.md. Runtime: speed
+~2-4 min, iou ~3-5 min for 200 samples x 4 embodiments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import cloak_jax  # noqa: E402,F401  (sets the CPU XLA flag before jax starts)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from cloak_jax import raster, robots  # noqa: E402
+from cloak_jax.letterbox import letterbox_intrinsics  # noqa: E402
+from cloak_jax.raster import render as render_mod  # noqa: E402
+
+SRC_HW = (180, 320)  # DROID wrist images
+
+
+def _cases(emb, n: int, seed: int):
+    """qpos [n, nq] (arm at home, g ~ U[0, 1]) and T_ee_cam [n, 4, 4] (+-1 cm, +-5 deg)."""
+    rng = np.random.default_rng(seed)
+    g = rng.uniform(0.0, 1.0, n)
+    arm = np.broadcast_to(emb.arm_home(), (n, len(emb.arm_joints)))
+    q = np.asarray(emb.qpos(arm, g), dtype=np.float64)
+    T0 = np.asarray(emb.wrist_camera.T_ee_cam)
+    T = np.stack([render_mod.perturb(T0, rng) for _ in range(n)])
+    return q, T
+
+
+def _time(fn, repeats: int, min_s: float):
+    ts, t_end = [], time.perf_counter() + min_s
+    while len(ts) < repeats or time.perf_counter() < t_end:
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return min(ts), float(np.median(ts))
+
+
+def bench_ours(r: raster.MaskRenderer, q, T, K, size: int, repeats: int, min_s: float):
+    """(compile s, min s, median s) of one batched call of the jitted core."""
+    n = q.shape[0]
+    args = (r.geometry, r.mjx_model, jnp.asarray(q, jnp.float32), jnp.asarray(T, jnp.float32),
+            jnp.asarray(K, jnp.float32), jnp.float32(r.znear))
+    kw = dict(body_id=r.body_id, height=size, width=size, dilate_px=0, mode=r.mode,
+              budget=r.budget_for(size), cull_back=r.cull_back, cam_batched=True,
+              K_batched=False)
+    args = jax.device_put(args)
+    t0 = time.perf_counter()
+    masks, overflow = render_mod._render_batch(*args, **kw)
+    jax.block_until_ready(masks)
+    compile_s = time.perf_counter() - t0
+    assert int(jnp.max(overflow)) == 0, f"crossing budget overflow at batch {n}"
+
+    def call():
+        jax.block_until_ready(render_mod._render_batch(*args, **kw))
+
+    return (compile_s,) + _time(call, repeats, min_s)
+
+
+def bench_mujoco(emb, q, T, K, size: int, full_scene: bool, frames: int):
+    """(min s, median s) per frame of MuJoCo's segmentation render, same cameras."""
+    geoms = np.arange(emb.mj_model.ngeom) if full_scene else emb.ee_geoms
+    ref = raster.MujocoMaskRenderer(emb.mj_model, geoms, size, size)
+    body = emb.wrist_camera.body
+    ts = []
+    try:
+        for i in range(frames):
+            j = i % len(q)
+            t0 = time.perf_counter()
+            ref.set_state(q[j])
+            ref.render(ref.body_pose(body) @ T[j], K)
+            ts.append(time.perf_counter() - t0)
+    finally:
+        ref.close()
+    ts = ts[3:]  # warm-up
+    return min(ts), float(np.median(ts))
+
+
+def run_speed(args) -> dict:
+    emb = robots.load(args.embodiment)
+    size = args.size
+    K = np.asarray(letterbox_intrinsics(emb.wrist_camera.K(*SRC_HW), *SRC_HW, size, size))
+    r = raster.mask_renderer(emb)
+    print(f"# {emb.name}: {r.mesh.num_triangles} mask triangles, {len(r.mesh.edge_verts)} edges; "
+          f"budget {r.budget_for(size)} crossings at {size} rows; device {jax.devices()[0]}")
+    out = {"embodiment": emb.name, "size": size, "device": str(jax.devices()[0]), "rows": []}
+    print("| what | batch | compile s | ms / mask (min) | ms / mask (median) | masks / s (min) |")
+    print("|---|---|---|---|---|---|")
+    for b in args.batches:
+        q, T = _cases(emb, b, seed=b)
+        c, tmin, tmed = bench_ours(r, q, T, K, size, args.repeats, args.min_time)
+        row = dict(what="ours (cloak_jax.raster)", batch=b, compile_s=c,
+                   ms_min=1e3 * tmin / b, ms_med=1e3 * tmed / b, per_s=b / tmin)
+        out["rows"].append(row)
+        print(f"| ours | {b} | {c:.2f} | {row['ms_min']:.4f} | {row['ms_med']:.4f} | "
+              f"{row['per_s']:,.0f} |", flush=True)
+    if args.mujoco:
+        q, T = _cases(emb, 64, seed=1)
+        for full, label in ((False, "MuJoCo seg, mask geoms only"), (True, "MuJoCo seg, full scene")):
+            tmin, tmed = bench_mujoco(emb, q, T, K, size, full, args.frames)
+            row = dict(what=label, batch=1, ms_min=1e3 * tmin, ms_med=1e3 * tmed, per_s=1 / tmin)
+            out["rows"].append(row)
+            print(f"| {label} | 1 | - | {row['ms_min']:.3f} | {row['ms_med']:.3f} | "
+                  f"{row['per_s']:,.0f} |", flush=True)
+    return out
+
+
+def run_iou(args) -> dict:
+    H, W = SRC_HW
+    out = {"size": [H, W], "samples": args.samples, "embodiments": {}}
+    print("| embodiment | samples | IoU min | IoU median | XOR px max | both empty | overflow |")
+    print("|---|---|---|---|---|---|---|")
+    for name in args.embodiments or robots.names():
+        emb = robots.load(name)
+        r = raster.mask_renderer(emb)
+        K = np.asarray(emb.wrist_camera.K(H, W))
+        q, T = _cases(emb, args.samples, seed=123)
+        ious, xors, empty, ovf = [], [], 0, 0
+        ref = raster.MujocoMaskRenderer(emb.mj_model, emb.ee_geoms, H, W, znear=r.znear)
+        try:
+            for s in range(0, args.samples, 50):
+                masks, overflow = r.render(q[s:s + 50], T[s:s + 50], K, H, W, return_overflow=True)
+                masks, ovf = np.asarray(masks), max(ovf, int(np.max(overflow)))
+                for i, m in enumerate(masks):
+                    ref.set_state(q[s + i])
+                    want = ref.render(ref.body_pose(emb.wrist_camera.body) @ T[s + i], K)
+                    union = (m | want).sum()
+                    empty += union == 0
+                    ious.append((m & want).sum() / union if union else 1.0)
+                    xors.append(int((m ^ want).sum()))
+        finally:
+            ref.close()
+        res = dict(iou_min=float(np.min(ious)), iou_median=float(np.median(ious)),
+                   xor_max=int(np.max(xors)), both_empty=int(empty), overflow=ovf)
+        out["embodiments"][name] = res
+        print(f"| {name} | {args.samples} | {res['iou_min']:.4f} | {res['iou_median']:.4f} | "
+              f"{res['xor_max']} | {empty} | {ovf} |", flush=True)
+    return out
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--what", choices=["speed", "iou", "all"], default="all")
+    p.add_argument("--embodiment", default="franka_robotiq", help="speed: which embodiment")
+    p.add_argument("--embodiments", nargs="*", default=None, help="iou: default all")
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
+    p.add_argument("--size", type=int, default=224, help="speed: square image size, px")
+    p.add_argument("--repeats", type=int, default=5, help="speed: timed calls per batch (min)")
+    p.add_argument("--min-time", type=float, default=2.0, help="speed: min seconds per batch")
+    p.add_argument("--frames", type=int, default=60, help="speed: MuJoCo frames per scene")
+    p.add_argument("--no-mujoco", dest="mujoco", action="store_false",
+                   help="speed: skip MuJoCo's renderer (e.g. no EGL on this machine)")
+    p.add_argument("--samples", type=int, default=200, help="iou: samples per embodiment")
+    p.add_argument("--out", default=None, help="write the results as JSON here")
+    args = p.parse_args()
+    res = {}
+    if args.what in ("speed", "all"):
+        res["speed"] = run_speed(args)
+    if args.what in ("iou", "all"):
+        res["iou"] = run_iou(args)
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
