@@ -1,0 +1,280 @@
+"""DROID episodes in the LeRobot layout: filters, the validation split, per-episode `T_ee_cam`.
+
+`Episodes(root, ...)` reads every episode's Parquet file once (numeric columns only; frames stay
+in the MP4s until asked for) and keeps the episodes that pass, in this order:
+
+  1. success   : DROID's success label (`Layout.success`, constant per episode) must be True
+  2. calibration: with a calibration table, the episode's row must exist, have status "ok" and
+                  outlier False (the paper drops ~1.7 % of DROID here); without a table the
+                  dataset's own extrinsics give T_ee_cam
+  3. finite    : state, actions and T_ee_cam free of NaN/inf (else skipped and counted)
+  4. split     : a deterministic 5 % validation split by episode (`split_episodes`)
+
+`Episodes.report` counts what each filter removed. `Episodes.sample(split, i)` returns one
+frame's raw sample; `cloak_jax.data.pipeline` turns samples into model batches.
+
+Conventions: state and actions are 7 joint positions (rad, DROID's order) + gripper g in [0, 1]
+(**0 = open, 1 = closed**, DROID's); actions are absolute joint-position targets. An action
+chunk at frame t is actions[t : t + H], the last action repeated past the episode's end
+(openpi's DROID padding). `T_ee_cam` maps camera-frame points (OpenCV optical frame) into the
+flange frame (DROID's EE frame).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from cloak_jax import transforms as tf
+from cloak_jax.data.lerobot import Layout, Meta, VideoReader, read_jsonl, read_meta
+
+ACTION_HORIZON = 16  # H: actions per chunk (openpi's DROID configs use 15-16)
+STATE_DIM = 8  # 7 joints + gripper
+
+_CALIB_FIELDS = {"episode_index": int, "T_ee_cam_xyz": list, "T_ee_cam_quat_wxyz": list, "loss": (int, float),
+                 "iterations": int, "converged": bool, "outlier": bool, "status": str}
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationRow:
+    """One row of the calibration table (written by the calibration CLI, one JSON line each)."""
+
+    episode_index: int
+    T_ee_cam: np.ndarray  # [4, 4] from T_ee_cam_xyz (m) and T_ee_cam_quat_wxyz
+    loss: float
+    iterations: int
+    converged: bool
+    outlier: bool
+    status: str  # "ok" or the reason calibration gave up
+
+
+def read_calibration_table(path: Path) -> dict[int, CalibrationRow]:
+    """{episode_index: CalibrationRow} from a JSON-lines table; bad rows name line and field."""
+    table = {}
+    for i, row in enumerate(read_jsonl(path), start=1):
+        where = f"calibration table {path}, line {i}"
+        for name, typ in _CALIB_FIELDS.items():
+            if name not in row:
+                raise ValueError(f"{where}: field {name!r} is missing (fields: {sorted(_CALIB_FIELDS)})")
+            if not isinstance(row[name], typ) or (typ is int and isinstance(row[name], bool)):
+                raise ValueError(f"{where}: field {name!r} = {row[name]!r} should be {typ}")
+        xyz, quat = np.asarray(row["T_ee_cam_xyz"], float), np.asarray(row["T_ee_cam_quat_wxyz"], float)
+        if xyz.shape != (3,) or quat.shape != (4,):
+            raise ValueError(f"{where}: T_ee_cam_xyz needs 3 numbers and T_ee_cam_quat_wxyz 4, "
+                             f"got {xyz.shape} and {quat.shape}")
+        norm = np.linalg.norm(quat)
+        T = tf.make_T(tf.quat_wxyz_to_matrix(quat / norm) if norm > 0 else np.full((3, 3), np.nan), xyz)
+        e = int(row["episode_index"])
+        if e in table:
+            raise ValueError(f"{where}: episode {e} appears twice; keep one row per episode")
+        table[e] = CalibrationRow(e, T, float(row["loss"]), int(row["iterations"]), bool(row["converged"]),
+                                  bool(row["outlier"]), str(row["status"]))
+    return table
+
+
+def split_key(episode_index: int, seed: int) -> float:
+    """A uniform number in [0, 1) fixed by (seed, episode): the split's sort key (sha256)."""
+    h = hashlib.sha256(f"cloak-split:{seed}:{episode_index}".encode()).digest()
+    return int.from_bytes(h[:8], "little") / 2.0**64
+
+
+def split_episodes(episode_indices, val_fraction: float = 0.05, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(train, val) episode indices: the ceil(val_fraction * n) episodes with the smallest
+    `split_key` are validation. Deterministic, independent of input order; at least one
+    validation episode whenever val_fraction > 0 and n >= 2."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction}")
+    eps = np.unique(np.asarray(list(episode_indices), np.int64))
+    n_val = 0 if val_fraction == 0 or len(eps) < 2 else min(len(eps) - 1, int(np.ceil(val_fraction * len(eps))))
+    order = np.argsort([split_key(int(e), seed) for e in eps], kind="stable")
+    val = np.sort(eps[order[:n_val]])
+    return np.setdiff1d(eps, val), val
+
+
+@dataclasses.dataclass
+class Report:
+    """What the filters did: episode counts (and which episodes, for the small ones)."""
+
+    total: int = 0
+    failed: int = 0  # success label False
+    uncalibrated: int = 0  # no table row, or status != "ok"
+    outlier: int = 0  # table says outlier
+    nonfinite: int = 0  # NaN/inf in state, actions or T_ee_cam
+    train: int = 0
+    val: int = 0
+    train_frames: int = 0
+    val_frames: int = 0
+    skipped: dict = dataclasses.field(default_factory=dict)  # episode -> reason
+
+    def summary(self) -> str:
+        return (f"{self.total} episodes: {self.failed} failed, {self.uncalibrated} uncalibrated, "
+                f"{self.outlier} calibration outliers, {self.nonfinite} with NaN/inf -> "
+                f"{self.train} train ({self.train_frames} frames), {self.val} val ({self.val_frames} frames)")
+
+
+def _column(table, name: str, n: int) -> np.ndarray:
+    col = table.column(name).combine_chunks()
+    if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type):
+        return np.asarray(col.flatten().to_numpy(zero_copy_only=False)).reshape(n, -1)
+    return col.to_numpy(zero_copy_only=False)
+
+
+class Episodes:
+    """The kept episodes of a DROID-style LeRobot dataset and random access to their frames.
+
+    root: the dataset folder (meta/info.json inside).
+    calibration_table: JSON-lines file of per-episode `T_ee_cam` (see `read_calibration_table`);
+      None: T_ee_cam from the dataset's extrinsics columns (`Layout.wrist_extrinsics` composed
+      with `Layout.ee_pose` at frame 0; the synthetic datasets store the true pose there).
+    val_fraction, split_seed: the validation split (`split_episodes`).
+    action_horizon: H, actions per chunk.
+    """
+
+    def __init__(self, root: Path, calibration_table: Path | None = None, val_fraction: float = 0.05,
+                 split_seed: int = 0, action_horizon: int = ACTION_HORIZON, layout: Layout = Layout()):
+        if action_horizon < 1:
+            raise ValueError(f"action_horizon must be >= 1, got {action_horizon}")
+        self.meta: Meta = read_meta(root)
+        self.root, self.layout, self.action_horizon = Path(root), layout, int(action_horizon)
+        features = self.meta.info.get("features", {})
+        for key in (layout.state, layout.action, layout.wrist):
+            if key not in features:
+                raise ValueError(f"{root}: feature {key!r} is not in meta/info.json (features: {sorted(features)}); "
+                                 f"pass a Layout with this dataset's names")
+        self.exterior_keys = tuple(k for k in layout.exterior if k in features)
+        if not self.exterior_keys:
+            raise ValueError(f"{root}: none of the exterior cameras {layout.exterior} is in meta/info.json")
+        table = read_calibration_table(calibration_table) if calibration_table is not None else None
+        if table is None and not {layout.wrist_extrinsics, layout.ee_pose} <= set(features):
+            raise ValueError(f"{root} has no {layout.wrist_extrinsics!r} / {layout.ee_pose!r} columns to derive "
+                             f"T_ee_cam from; pass calibration_table= (the calibration CLI's JSON-lines output)")
+        self.videos = VideoReader()
+        rep = Report()
+        kept: dict[int, dict] = {}
+        for row in self.meta.episodes:
+            e = int(row["episode_index"])
+            rep.total += 1
+            ep = self._load(e, row, table)
+            if isinstance(ep, str):
+                setattr(rep, ep, getattr(rep, ep) + 1)
+                rep.skipped[e] = ep
+            else:
+                kept[e] = ep
+        train, val = split_episodes(list(kept), val_fraction, split_seed)
+        self._splits = {"train": train, "val": val}
+        self._ep = kept
+        # frame tables per split: record i of a split is (episode, frame)
+        self._rows = {}
+        for name, eps in self._splits.items():
+            lens = [kept[int(e)]["length"] for e in eps]
+            self._rows[name] = (np.repeat(eps, lens).astype(np.int32),
+                                np.concatenate([np.arange(n) for n in lens] or [np.zeros(0)]).astype(np.int32))
+        rep.train, rep.val = len(train), len(val)
+        rep.train_frames, rep.val_frames = len(self._rows["train"][0]), len(self._rows["val"][0])
+        self.report = rep
+
+    def _load(self, e: int, row: dict, table) -> dict | str:
+        lay = self.layout
+        cols = [lay.state, lay.action] + [c for c in (lay.success, lay.wrist_extrinsics, lay.ee_pose, *lay.instructions)
+                                           if c in self.meta.info["features"]] + ["task_index"]
+        path = self.meta.data_path(e)
+        if not path.is_file():
+            raise FileNotFoundError(f"episode {e}: {path} is missing; re-download it or drop the episode "
+                                    f"from meta/episodes.jsonl")
+        t = pq.read_table(path, columns=[c for c in cols if c in pq.read_schema(path).names])
+        n = t.num_rows
+        if lay.success in t.column_names and not bool(t.column(lay.success)[0].as_py()):
+            return "failed"
+        if table is not None:
+            cal = table.get(e)
+            if cal is None or cal.status != "ok":
+                return "uncalibrated"
+            if cal.outlier:
+                return "outlier"
+            T_ee_cam = cal.T_ee_cam
+        else:
+            T_base_ee = tf.pose6_to_T(_column(t, lay.ee_pose, n)[0])
+            T_base_cam = tf.pose6_to_T(_column(t, lay.wrist_extrinsics, n)[0])
+            T_ee_cam = tf.invert_T(T_base_ee) @ T_base_cam
+        state = _column(t, lay.state, n).astype(np.float32)
+        action = _column(t, lay.action, n).astype(np.float32)
+        for name, x in ((lay.state, state), (lay.action, action)):
+            if x.shape != (n, STATE_DIM):
+                raise ValueError(f"episode {e}: {name} has shape {x.shape}, expected ({n}, {STATE_DIM}) "
+                                 f"(7 joints + gripper)")
+        if not (np.isfinite(state).all() and np.isfinite(action).all() and np.isfinite(T_ee_cam).all()):
+            return "nonfinite"
+        prompts = [str(t.column(c)[0].as_py()) for c in lay.instructions if c in t.column_names]
+        prompts = [p for p in prompts if p.strip()]
+        if not prompts:  # LeRobot's task list
+            prompts = [self.meta.tasks.get(int(t.column("task_index")[0].as_py()), "")] if "task_index" in t.column_names \
+                else list(row.get("tasks", []))
+        return {"length": n, "state": state, "action": action, "T_ee_cam": T_ee_cam.astype(np.float32),
+                "prompts": tuple(prompts)}
+
+    # ------------------------------------------------------------------ access
+
+    def episodes(self, split: str) -> np.ndarray:
+        """Episode indices of a split ("train" or "val"), sorted."""
+        if split not in self._splits:
+            raise ValueError(f"split must be 'train' or 'val', got {split!r}")
+        return self._splits[split]
+
+    def num_frames(self, split: str) -> int:
+        self.episodes(split)
+        return len(self._rows[split][0])
+
+    def episode(self, e: int) -> dict:
+        """The kept episode's arrays: length, state [n, 8], action [n, 8], T_ee_cam [4, 4], prompts."""
+        if e not in self._ep:
+            why = self.report.skipped.get(e, "not in the dataset")
+            raise KeyError(f"episode {e} is not kept ({why})")
+        return self._ep[e]
+
+    def locate(self, split: str, i: int) -> tuple[int, int]:
+        """(episode, frame) of record i of a split."""
+        eps, frames = self._rows[split]
+        if not 0 <= i < len(eps):
+            raise IndexError(f"record {i} outside split {split!r} of {len(eps)} frames")
+        return int(eps[i]), int(frames[i])
+
+    def action_chunk(self, e: int, t: int) -> np.ndarray:
+        """float32 [H, 8]: actions t .. t + H - 1, the last action repeated past the end."""
+        ep = self.episode(e)
+        idx = np.minimum(t + np.arange(self.action_horizon), ep["length"] - 1)
+        return ep["action"][idx]
+
+    def sample(self, e: int, t: int, exterior: int = 0, prompt: int = 0) -> dict:
+        """Raw sample of frame t of episode e (images at the dataset's resolution, unnormalized).
+
+        exterior / prompt: which exterior camera and which instruction (taken modulo how many
+        the episode has). Returns wrist, exterior uint8 [h, w, 3]; state float32 [8] (= qpos_src);
+        actions float32 [H, 8]; T_ee_cam float32 [4, 4]; prompt str; episode_index, frame_index.
+        """
+        ep = self.episode(e)
+        if not 0 <= t < ep["length"]:
+            raise IndexError(f"frame {t} outside episode {e} of {ep['length']} frames")
+        ext_key = self.exterior_keys[exterior % len(self.exterior_keys)]
+        return {
+            "wrist": self.videos.frame(self.meta.video_path(self.layout.wrist, e), t),
+            "exterior": self.videos.frame(self.meta.video_path(ext_key, e), t),
+            "state": ep["state"][t],
+            "actions": self.action_chunk(e, t),
+            "T_ee_cam": ep["T_ee_cam"],
+            "prompt": ep["prompts"][prompt % len(ep["prompts"])],
+            "episode_index": np.int32(e),
+            "frame_index": np.int32(t),
+        }
+
+    def frames_of(self, split: str) -> tuple[np.ndarray, np.ndarray]:
+        """All (state [N, 8], action [N, 8]) rows of a split's episodes (for statistics)."""
+        eps = self.episodes(split)
+        if len(eps) == 0:
+            return np.zeros((0, STATE_DIM), np.float32), np.zeros((0, STATE_DIM), np.float32)
+        return (np.concatenate([self._ep[int(e)]["state"] for e in eps]),
+                np.concatenate([self._ep[int(e)]["action"] for e in eps]))

@@ -1,0 +1,91 @@
+"""Quantile normalization of state and actions (openpi's pi0.5 convention), with stored statistics.
+
+    normalized = (x - q01) / (q99 - q01 + 1e-6) * 2 - 1        (so q01 -> -1, q99 -> +1)
+    x          = (normalized + 1) / 2 * (q99 - q01 + 1e-6) + q01
+
+No clipping (openpi does not clip either; values beyond the 1st/99th percentile leave [-1, 1],
+and the discrete state tokens then clip to the end bins). Statistics are per dimension over
+every frame of the training split, saved as openpi's `norm_stats.json`
+({"norm_stats": {"state": {"mean", "std", "q01", "q99"}, "actions": {...}}}), by default next
+to the dataset: `<root>/meta/norm_stats.json`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+EPS = 1e-6  # openpi's denominator guard
+KEYS = ("state", "actions")
+
+
+@dataclasses.dataclass(frozen=True)
+class Stats:
+    """Per-dimension statistics of one quantity (float32 [d] each)."""
+
+    mean: np.ndarray
+    std: np.ndarray
+    q01: np.ndarray
+    q99: np.ndarray
+
+    def to_json(self) -> dict:
+        return {k: np.asarray(getattr(self, k), np.float64).tolist() for k in ("mean", "std", "q01", "q99")}
+
+    @staticmethod
+    def of(x: np.ndarray) -> "Stats":
+        """Statistics of rows x [n, d] (exact quantiles, numpy's linear interpolation)."""
+        x = np.asarray(x, np.float64)
+        if x.ndim != 2 or len(x) == 0:
+            raise ValueError(f"need rows [n, d] with n >= 1 to compute statistics, got shape {x.shape}")
+        q01, q99 = np.quantile(x, [0.01, 0.99], axis=0)
+        f = lambda a: np.asarray(a, np.float32)  # noqa: E731
+        return Stats(f(x.mean(0)), f(x.std(0)), f(q01), f(q99))
+
+
+NormStats = dict[str, Stats]  # {"state": Stats, "actions": Stats}
+
+
+def compute_norm_stats(state: np.ndarray, actions: np.ndarray) -> NormStats:
+    """Statistics of state rows [n, 8] and action rows [n, 8] (every frame, not chunks)."""
+    return {"state": Stats.of(state), "actions": Stats.of(actions)}
+
+
+def default_path(root: Path) -> Path:
+    return Path(root) / "meta" / "norm_stats.json"
+
+
+def save_norm_stats(stats: NormStats, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"norm_stats": {k: s.to_json() for k, s in stats.items()}}, indent=2))
+    return path
+
+
+def load_norm_stats(path: Path) -> NormStats:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"normalization statistics {path} are missing; compute them with "
+                                f"cloak_jax.data.write_norm_stats(root) (or experiments/make_dataset.py)")
+    raw = json.loads(path.read_text()).get("norm_stats")
+    if not isinstance(raw, dict) or not all(k in raw for k in KEYS):
+        raise ValueError(f"{path}: expected {{'norm_stats': {{'state': ..., 'actions': ...}}}} (openpi's format)")
+    out = {}
+    for k in KEYS:
+        try:
+            out[k] = Stats(**{f: np.asarray(raw[k][f], np.float32) for f in ("mean", "std", "q01", "q99")})
+        except KeyError as e:
+            raise ValueError(f"{path}: norm_stats[{k!r}] lacks field {e}") from e
+    return out
+
+
+def normalize(x: np.ndarray, s: Stats) -> np.ndarray:
+    """Quantile-normalize x [..., d] (float32)."""
+    return ((np.asarray(x, np.float32) - s.q01) / (s.q99 - s.q01 + EPS) * 2.0 - 1.0).astype(np.float32)
+
+
+def unnormalize(y: np.ndarray, s: Stats) -> np.ndarray:
+    """Inverse of `normalize`."""
+    return ((np.asarray(y, np.float32) + 1.0) / 2.0 * (s.q99 - s.q01 + EPS) + s.q01).astype(np.float32)

@@ -1,0 +1,210 @@
+"""The input pipeline: episodes -> model batches, on grain, with exact resume.
+
+Batch contract (numpy, one dict per batch; B = per-process batch = batch_size / process_count;
+L = max_token_len; H = action_horizon = 16):
+
+  wrist         uint8   [B, 224, 224, 3]  wrist image, letterboxed (`cloak_jax.letterbox`; DROID's
+                                          180 x 320 -> 126 image rows, 49 px of 0 above and below)
+  exterior      uint8   [B, 224, 224, 3]  one exterior camera, letterboxed the same way
+  state         float32 [B, 8]            7 joints + gripper, quantile-normalized (q01 -> -1, q99 -> 1)
+  actions       float32 [B, H, 8]         joint-position targets + gripper, same normalization
+  qpos_src      float32 [B, 8]            RAW state: 7 joints (rad) + gripper g in [0, 1]
+                                          (**0 = open, 1 = closed**, clipped to [0, 1]) for mask rendering
+  T_ee_cam      float32 [B, 4, 4]         wrist camera (OpenCV optical frame) -> flange (DROID EE frame)
+  tokens        int32   [B, L]            "Task: ..., State: <256-bin discretized normalized state>;\\nAction: "
+  token_mask    bool    [B, L]            True on real tokens
+  episode_index int32   [B]
+  frame_index   int32   [B]
+
+Images stay uint8 (the model wants float [-1, 1]: x / 127.5 - 1 on device). The mask of the
+wrist image is rendered at the 180 x 320 source resolution from (qpos_src, T_ee_cam) and
+letterboxed with the same `cloak_jax.letterbox`, so it stays aligned with `wrist`.
+
+Pipeline (grain `DataLoader`): IndexSampler over the split's frames (shuffled by `seed`,
+sharded by `jax.process_index()` / `jax.process_count()`), the data source decodes the two
+frames (grain's reader threads decode in parallel; opencv releases the GIL), a per-sample map
+normalizes and tokenizes, `Batch`, and a per-batch map letterboxes on the CPU device (so a GPU
+host never ships raw frames to the accelerator here). Per-frame choices (which exterior camera,
+which of DROID's up to three instructions) are a hash of (seed, frame): fixed across epochs.
+The iterator's `get_state()` / `set_state()` (bytes) resume exactly; orbax can store it with
+`grain.checkpoint.CheckpointSave(loader_iterator)`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+from pathlib import Path
+
+import grain
+import jax
+import numpy as np
+
+from cloak_jax.data import normalization as nrm
+from cloak_jax.data.episodes import ACTION_HORIZON, Episodes
+from cloak_jax.letterbox import letterbox
+from cloak_jax.model.tokenizer import ByteTokenizer, PromptTokenizer, SentencePieceTokenizer
+
+BATCH_KEYS = ("wrist", "exterior", "state", "actions", "qpos_src", "T_ee_cam", "tokens", "token_mask",
+              "episode_index", "frame_index")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """What the loader reads and how it batches (one home for the data hyperparameters)."""
+
+    root: str  # dataset folder in the LeRobot layout (meta/info.json inside)
+    calibration_table: str | None = None  # JSON-lines per-episode T_ee_cam; None: the dataset's extrinsics
+    norm_stats: str | None = None  # openpi norm_stats.json; None: <root>/meta/norm_stats.json
+    batch_size: int = 32  # global batch; each process loads batch_size / process_count
+    seed: int = 0  # shuffling and per-frame choices
+    val_fraction: float = 0.05  # validation share of the kept episodes
+    split_seed: int = 0  # which episodes are validation (keep fixed across runs)
+    action_horizon: int = ACTION_HORIZON  # H, actions per chunk
+    image_size: int = 224  # square letterbox size, px
+    max_token_len: int = 200  # prompt token budget (must match the model config)
+    tokenizer: str = "byte"  # "byte" (offline ByteTokenizer) or a SentencePiece tokenizer.model path
+    read_threads: int = 8  # grain reader threads (video decoding)
+    worker_count: int = 0  # grain worker processes (0: in-process)
+
+
+def make_tokenizer(config: DataConfig) -> PromptTokenizer:
+    text = ByteTokenizer() if config.tokenizer == "byte" else SentencePieceTokenizer(config.tokenizer)
+    return PromptTokenizer(text, config.max_token_len, on_overflow="truncate")
+
+
+def _choice(seed: int, e: int, t: int, what: str) -> int:
+    h = hashlib.blake2b(f"{what}:{seed}:{e}:{t}".encode(), digest_size=8).digest()
+    return int.from_bytes(h, "little")
+
+
+class FrameSource(grain.sources.RandomAccessDataSource):
+    """grain data source: record i of a split -> raw sample (decoded frames, raw state/actions)."""
+
+    def __init__(self, episodes: Episodes, split: str, seed: int):
+        self.episodes, self.split, self.seed = episodes, split, seed
+        self._n = episodes.num_frames(split)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __repr__(self) -> str:
+        # grain stores this in the iterator state and refuses to resume on a different one:
+        # same split, seed and kept episodes (indices and lengths) -- not the folder's path.
+        eps = self.episodes.episodes(self.split)
+        lens = [self.episodes.episode(int(e))["length"] for e in eps]
+        digest = hashlib.sha256(np.asarray([eps, lens], np.int64).tobytes()).hexdigest()[:16]
+        return f"FrameSource(split={self.split!r}, seed={self.seed}, frames={self._n}, episodes={digest})"
+
+    def __getitem__(self, i: int) -> dict:
+        e, t = self.episodes.locate(self.split, int(i))
+        return self.episodes.sample(e, t, exterior=_choice(self.seed, e, t, "exterior"),
+                                    prompt=_choice(self.seed, e, t, "prompt"))
+
+
+class ToModelInputs(grain.transforms.Map):
+    """Per sample: normalize state/actions, tokenize prompt + discretized state, keep raw qpos."""
+
+    def __init__(self, stats: nrm.NormStats, tokenizer: PromptTokenizer):
+        self.stats, self.tokenizer = stats, tokenizer
+
+    def map(self, s: dict) -> dict:
+        state = nrm.normalize(s["state"], self.stats["state"])
+        tokens, mask = self.tokenizer.tokenize(s["prompt"], state)
+        qpos = np.asarray(s["state"], np.float32).copy()
+        qpos[7] = np.clip(qpos[7], 0.0, 1.0)
+        return {"wrist": s["wrist"], "exterior": s["exterior"], "state": state,
+                "actions": nrm.normalize(s["actions"], self.stats["actions"]), "qpos_src": qpos,
+                "T_ee_cam": np.asarray(s["T_ee_cam"], np.float32), "tokens": tokens, "token_mask": mask,
+                "episode_index": np.int32(s["episode_index"]), "frame_index": np.int32(s["frame_index"])}
+
+
+@functools.lru_cache(maxsize=8)
+def _letterbox_fn(size: int):
+    return jax.jit(lambda x: letterbox(x, size, size))
+
+
+class LetterboxImages(grain.transforms.Map):
+    """Per batch: letterbox `wrist` and `exterior` [B, h, w, 3] uint8 on the CPU device."""
+
+    def __init__(self, size: int):
+        self.size = size
+
+    def map(self, b: dict) -> dict:
+        cpu = jax.devices("cpu")[0]
+        f = _letterbox_fn(self.size)
+        out = dict(b)
+        for k in ("wrist", "exterior"):
+            out[k] = np.asarray(jax.device_get(f(jax.device_put(b[k], cpu))))
+        return out
+
+
+def norm_stats_path(config: DataConfig) -> Path:
+    return Path(config.norm_stats) if config.norm_stats else nrm.default_path(Path(config.root))
+
+
+def open_episodes(config: DataConfig) -> Episodes:
+    return Episodes(Path(config.root), calibration_table=config.calibration_table,
+                    val_fraction=config.val_fraction, split_seed=config.split_seed,
+                    action_horizon=config.action_horizon)
+
+
+def write_norm_stats(config: DataConfig, episodes: Episodes | None = None) -> Path:
+    """Compute q01/q99 (and mean/std) of state and actions over the train split and save them
+    at `norm_stats_path(config)` (openpi's norm_stats.json format)."""
+    episodes = episodes or open_episodes(config)
+    state, actions = episodes.frames_of("train")
+    return nrm.save_norm_stats(nrm.compute_norm_stats(state, actions), norm_stats_path(config))
+
+
+@dataclasses.dataclass
+class Loader:
+    """A grain DataLoader yielding contract batches, plus what the trainer checkpoints with it."""
+
+    data_loader: grain.DataLoader
+    episodes: Episodes
+    norm_stats: nrm.NormStats
+    batch_size: int  # per process
+
+    def __iter__(self):
+        """A `grain.DataLoaderIterator`: next() -> batch dict; get_state() / set_state(bytes)."""
+        return iter(self.data_loader)
+
+
+def make_loader(config: DataConfig, split: str = "train", *, shuffle: bool | None = None,
+                num_epochs: int | None = None, drop_remainder: bool = True, episodes: Episodes | None = None,
+                shard_index: int | None = None, shard_count: int | None = None) -> Loader:
+    """The loader of one split.
+
+    shuffle: default True for "train", False for "val". num_epochs: None = repeat forever
+    (train default), 1 for one pass (val default). shard_index / shard_count: this process's
+    shard (default `jax.process_index()` / `jax.process_count()`); each shard sees a disjoint
+    1 / shard_count of the records and loads batch_size / shard_count per batch.
+    """
+    if split not in ("train", "val"):
+        raise ValueError(f"split must be 'train' or 'val', got {split!r}")
+    shard_index = jax.process_index() if shard_index is None else shard_index
+    shard_count = jax.process_count() if shard_count is None else shard_count
+    if config.batch_size % shard_count:
+        raise ValueError(f"batch_size {config.batch_size} is not divisible by the {shard_count} processes; "
+                         f"pick a multiple of {shard_count}")
+    per_process = config.batch_size // shard_count
+    episodes = episodes or open_episodes(config)
+    n = episodes.num_frames(split)
+    if n < config.batch_size and drop_remainder:
+        raise ValueError(f"split {split!r} has {n} frames, fewer than batch_size {config.batch_size} "
+                         f"({episodes.report.summary()}); lower batch_size or add episodes")
+    stats = nrm.load_norm_stats(norm_stats_path(config))
+    shuffle = (split == "train") if shuffle is None else shuffle
+    num_epochs = (None if split == "train" else 1) if num_epochs is None else num_epochs
+    shard = grain.sharding.ShardOptions(shard_index=shard_index, shard_count=shard_count, drop_remainder=True)
+    sampler = grain.samplers.IndexSampler(num_records=n, shard_options=shard, shuffle=shuffle,
+                                          num_epochs=num_epochs, seed=config.seed)
+    ops = [ToModelInputs(stats, make_tokenizer(config)),
+           grain.transforms.Batch(batch_size=per_process, drop_remainder=drop_remainder),
+           LetterboxImages(config.image_size)]
+    dl = grain.DataLoader(data_source=FrameSource(episodes, split, config.seed), sampler=sampler, operations=ops,
+                          worker_count=config.worker_count,
+                          read_options=grain.ReadOptions(num_threads=config.read_threads, prefetch_buffer_size=2 * per_process))
+    return Loader(dl, episodes, stats, per_process)

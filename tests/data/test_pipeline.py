@@ -1,0 +1,152 @@
+"""The input pipeline: the batch contract, normalization, tokens, exact resume, seeds, shards."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cloak_jax.data import BATCH_KEYS, DataConfig, load_norm_stats, make_loader, normalize, unnormalize, write_norm_stats
+from cloak_jax.letterbox import letterbox
+from cloak_jax.model.tokenizer import ByteTokenizer
+
+from .conftest import decode_frame, state_of, write_tiny
+
+L = 96  # prompt budget of these tests
+
+
+@pytest.fixture
+def config(tmp_path) -> DataConfig:
+    root = write_tiny(tmp_path / "ds", lengths=(20, 12, 9, 15, 11, 13), nan_action=(4,))
+    cfg = DataConfig(root=str(root), batch_size=4, max_token_len=L, val_fraction=0.2, read_threads=2)
+    write_norm_stats(cfg)
+    return cfg
+
+
+def take(it, n):
+    return [next(it) for _ in range(n)]
+
+
+def test_batch_contract(config):
+    loader = make_loader(config)
+    b = next(iter(loader))
+    B = 4
+    spec = {"wrist": (np.uint8, (B, 224, 224, 3)), "exterior": (np.uint8, (B, 224, 224, 3)),
+            "state": (np.float32, (B, 8)), "actions": (np.float32, (B, 16, 8)), "qpos_src": (np.float32, (B, 8)),
+            "T_ee_cam": (np.float32, (B, 4, 4)), "tokens": (np.int32, (B, L)), "token_mask": (np.bool_, (B, L)),
+            "episode_index": (np.int32, (B,)), "frame_index": (np.int32, (B,))}
+    assert set(b) == set(BATCH_KEYS) == set(spec)
+    for k, (dtype, shape) in spec.items():
+        assert b[k].dtype == dtype and b[k].shape == shape, k
+    assert set(b["episode_index"]) <= set(loader.episodes.episodes("train"))
+    for i in range(B):  # each sample agrees with the episode it names
+        e, t = int(b["episode_index"][i]), int(b["frame_index"][i])
+        raw = loader.episodes.sample(e, t)
+        np.testing.assert_array_equal(b["qpos_src"][i], raw["state"])
+        np.testing.assert_allclose(b["state"][i], normalize(raw["state"], loader.norm_stats["state"]), atol=1e-6)
+        np.testing.assert_allclose(b["actions"][i], normalize(raw["actions"], loader.norm_stats["actions"]), atol=1e-6)
+        np.testing.assert_array_equal(b["wrist"][i], np.asarray(letterbox(raw["wrist"], 224, 224)))
+        # letterboxed 36 x 64 -> 126 x 224 band, 49 rows of zero padding above and below
+        assert (b["wrist"][i, :49] == 0).all() and (b["wrist"][i, 175:] == 0).all()
+        assert b["wrist"][i, 49:175].max() > 200  # the image band (MP4 is lossy)
+
+
+def test_norm_stats_are_train_quantiles(config):
+    loader = make_loader(config)
+    eps = loader.episodes
+    assert eps.report.nonfinite == 1  # episode 4 has a NaN action: skipped, not in the statistics
+    rows = np.concatenate([state_of(int(e), eps.episode(int(e))["length"]) for e in eps.episodes("train")])
+    s = load_norm_stats(config.root + "/meta/norm_stats.json")["state"]
+    np.testing.assert_allclose(s.q01, np.percentile(rows, 1, axis=0), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(s.q99, np.percentile(rows, 99, axis=0), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(normalize(s.q01, s), -1.0, atol=1e-5)
+    np.testing.assert_allclose(normalize(s.q99, s), 1.0, atol=1e-5)
+    x = np.random.default_rng(0).normal(size=(5, 8)).astype(np.float32)
+    np.testing.assert_allclose(unnormalize(normalize(x, s), s), x, atol=1e-5)
+
+
+def test_tokens_hold_prompt_and_discretized_state(config):
+    b = next(iter(make_loader(config)))
+    tok = ByteTokenizer()
+    for i in range(4):
+        n = int(b["token_mask"][i].sum())
+        assert b["token_mask"][i, :n].all() and not b["token_mask"][i, n:].any()
+        assert b["tokens"][i, 0] == tok.bos_id and (b["tokens"][i, n:] == tok.pad_id).all()
+        bins = np.clip(np.floor((b["state"][i].astype(np.float64) + 1.0) / 2.0 * 256), 0, 255).astype(int)
+        e = int(b["episode_index"][i])
+        expect = f"Task: task number {e}, State: {' '.join(map(str, bins))};\nAction: "
+        assert tok.decode(b["tokens"][i, 1:n]) == expect
+
+
+def test_resume_gives_the_same_next_batches(config):
+    it = iter(make_loader(config))
+    take(it, 3)
+    state = it.get_state()
+    after = take(it, 4)
+    it2 = iter(make_loader(config))
+    it2.set_state(state)
+    again = take(it2, 4)
+    for a, b in zip(after, again):
+        for k in BATCH_KEYS:
+            np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_seed_fixes_the_order(config):
+    order = lambda cfg: np.concatenate([b["episode_index"] * 100 + b["frame_index"]  # noqa: E731
+                                        for b in take(iter(make_loader(cfg)), 6)])
+    a, b = order(config), order(config)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, order(dataclasses.replace(config, seed=1)))
+    n = make_loader(config).episodes.num_frames("train")
+    assert len(set(a[: n - n % 4].tolist())) == min(len(a), n - n % 4)  # an epoch visits frames without repeats
+
+
+def test_shards_are_disjoint_and_cover(config):
+    cfg = dataclasses.replace(config, batch_size=2)
+    seen = []
+    for k in range(2):
+        loader = make_loader(cfg, shuffle=False, num_epochs=1, shard_index=k, shard_count=2)
+        assert loader.batch_size == 1
+        seen.append({(int(b["episode_index"][0]), int(b["frame_index"][0])) for b in loader})
+    n = make_loader(cfg).episodes.num_frames("train")
+    assert not seen[0] & seen[1] and len(seen[0] | seen[1]) == n - n % 2
+
+
+def test_val_loader_one_pass_over_val(config):
+    loader = make_loader(config, "val", drop_remainder=False)
+    eps = loader.episodes
+    got = [(int(e), int(t)) for b in loader for e, t in zip(b["episode_index"], b["frame_index"])]
+    want = [(int(e), t) for e in eps.episodes("val") for t in range(eps.episode(int(e))["length"])]
+    assert got == want and set(eps.episodes("val")).isdisjoint(eps.episodes("train"))
+
+
+def test_bad_inputs(config, tmp_path):
+    with pytest.raises(ValueError, match="not divisible"):
+        make_loader(config, shard_count=3)
+    with pytest.raises(ValueError, match="fewer than batch_size"):
+        make_loader(dataclasses.replace(config, batch_size=4096))
+    with pytest.raises(FileNotFoundError, match="write_norm_stats"):
+        make_loader(dataclasses.replace(config, norm_stats=str(tmp_path / "none.json")))
+    with pytest.raises(ValueError, match="split must be"):
+        make_loader(config, "test")
+
+
+def test_corrupt_video_fails_loudly_in_the_loader(config):
+    from cloak_jax.data import read_meta
+
+    loader = make_loader(config, shuffle=False)
+    meta = read_meta(config.root)
+    for e in loader.episodes.episodes("train"):
+        meta.video_path("observation.images.wrist_left", int(e)).write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="cannot be decoded"):
+        next(iter(loader))
+
+
+def test_decoded_frames_match_labels(config):
+    b = next(iter(make_loader(config)))
+    for i in range(4):  # the letterboxed band still carries the frame's code when undone
+        import cv2
+
+        band = cv2.resize(b["wrist"][i, 49:175], (64, 36), interpolation=cv2.INTER_AREA)
+        assert decode_frame(band) == (int(b["episode_index"][i]), int(b["frame_index"][i]))
