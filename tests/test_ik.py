@@ -1,0 +1,320 @@
+"""cloak_jax.ik against independent references: Mink (the solver it replaces), daqp (the box QP),
+MuJoCo's mj_jacSite / mj_jacBody, Mink's SE(3) log, and finite differences.
+
+`mink_solve` below is also the Mink side of experiments/bench_ik.py (one home for the reference).
+Parity runs in float64 (`jax.enable_x64` inside each test).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from jax import enable_x64
+
+from cloak_jax import ik, robots
+
+FRAMES_SRC2TRG_COST = np.array([[1, 1, 1, 0.05, 0.05, 0.05], [1, 1, 1, 0.05, 0.05, 0.05], [0, 0, 0, 0.1, 0.1, 0.1]])
+
+
+# ----------------------------------------------------------------------------- the Mink reference
+
+
+def mink_solve(mj_model, frames, p: ik.Params, t: ik.Targets, q0, n_iters: int, limits: bool = True) -> np.ndarray:
+    """`n_iters` mink.solve_ik iterations (daqp) on the same tasks as `ik.solve(..., p, t, q0)`."""
+    import mink
+
+    conf = mink.Configuration(mj_model)
+    conf.update(np.array(q0, dtype=np.float64))
+    tasks = []
+    for k, (kind, name) in enumerate(frames):
+        task = mink.FrameTask(
+            name,
+            kind,
+            position_cost=np.asarray(p.frame_cost[k, :3]),
+            orientation_cost=np.asarray(p.frame_cost[k, 3:]),
+            lm_damping=float(p.lm_damping[k]),
+        )
+        R = np.asarray(t.rot[k], np.float64)
+        task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(R), np.asarray(t.pos[k], np.float64)))
+        tasks.append(task)
+    tasks.append(mink.DampingTask(mj_model, np.asarray(p.damping_cost)))
+    posture = mink.PostureTask(mj_model, np.asarray(p.posture_cost))
+    posture.set_target(np.asarray(t.q_posture, np.float64))
+    tasks.append(posture)
+    lims = [mink.ConfigurationLimit(mj_model, gain=float(p.gamma))] if limits else []
+    for _ in range(n_iters):
+        v = mink.solve_ik(conf, tasks, 1.0, "daqp", damping=float(p.damping), limits=lims)
+        conf.integrate_inplace(v, 1.0)
+    return conf.q.copy()
+
+
+# ----------------------------------------------------------------------------- fixtures
+
+
+def _problem(name: str, rng: np.random.Generator, spread: float = 0.3):
+    """src2trg-weighted problem on `name`: tips of a random reachable pose, start nearby."""
+    emb = robots.load(name)
+    m = emb.mj_model
+    frames = [("site", emb.tip_sites[0]), ("site", emb.tip_sites[1]), ("body", emb.ee_body)]
+    kn = ik.kin(m, frames)
+    arm = np.zeros(m.nv, bool)
+    arm[emb.arm_qadr] = True
+    p = ik.params(3, m.nv, FRAMES_SRC2TRG_COST, 1.0, np.where(arm, 1e-2, 0.0), np.where(arm, 1.0, 0.1))
+    a_goal = emb.random_arm_q(rng, 1, margin=0.2)[0]
+    q_goal = np.asarray(emb.qpos(a_goal, rng.uniform()), np.float64)
+    a0 = np.clip(a_goal + rng.normal(0.0, spread, a_goal.shape), emb.arm_range[:, 0], emb.arm_range[:, 1])
+    q0 = np.asarray(emb.qpos(a0, rng.uniform()), np.float64)
+    d = mujoco.MjData(m)
+    d.qpos[:] = q_goal
+    mujoco.mj_kinematics(m, d)
+    d0 = mujoco.MjData(m)
+    d0.qpos[:] = q0
+    mujoco.mj_kinematics(m, d0)
+    tips = [m.site(s).id for s in emb.tip_sites]
+    ee = m.body(emb.ee_body).id
+    pos = np.stack([d.site_xpos[tips[0]], d.site_xpos[tips[1]], d0.xpos[ee]])
+    rot = np.stack([d.site_xmat[tips[0]].reshape(3, 3), d.site_xmat[tips[1]].reshape(3, 3), d0.xmat[ee].reshape(3, 3)])
+    return emb, frames, kn, p, ik.Targets(pos, rot, q0), q0, q_goal
+
+
+def _f64(*trees):
+    return [ik.cast(t, jnp.float64) for t in trees]
+
+
+def _random_rot(rng, angle=None):
+    w = rng.normal(size=3)
+    w /= np.linalg.norm(w)
+    a = rng.uniform(0, np.pi) if angle is None else angle
+    R = np.zeros((3, 3))
+    mujoco.mju_quat2Mat(R.reshape(-1), np.concatenate([[np.cos(a / 2)], np.sin(a / 2) * w]))
+    return R
+
+
+# ----------------------------------------------------------------------------- Lie group pieces
+
+
+def test_se3_log_matches_mink():
+    import mink
+
+    rng = np.random.default_rng(0)
+    with enable_x64(True):
+        log = jax.jit(ik.se3_log)
+        for angle in [None, None, None, 1e-9, 1e-4, np.pi - 1e-6, np.pi - 1e-3]:
+            R = _random_rot(rng, angle)
+            p = rng.normal(size=3)
+            ref = mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(R), p).log()
+            np.testing.assert_allclose(np.asarray(log(jnp.asarray(p), jnp.asarray(R))), ref, atol=1e-7)
+
+
+def test_se3_jl_inv_matches_mink():
+    import mink
+
+    rng = np.random.default_rng(1)
+    with enable_x64(True):
+        f = jax.jit(ik.se3_jl_inv)
+        # 1e-6 is below Mink's identity cut-off (theta^2 < 1e-10), 1e-4 just above it
+        for angle in [None, None, 1e-6, 1e-4, 1e-3, 3.0]:
+            R = _random_rot(rng, angle)
+            T = mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(R), rng.normal(size=3))
+            # mink: jlog(T) = rjacinv(log T); rjacinv(c) = ljacinv(-c)
+            np.testing.assert_allclose(np.asarray(f(jnp.asarray(-T.log()))), T.jlog(), atol=1e-8)
+
+
+# ----------------------------------------------------------------------------- Jacobians
+
+
+@pytest.mark.parametrize("name", ["franka_umi", "franka_hand", "yam", "franka_robotiq"])
+def test_frame_jacobians_match_mujoco(name):
+    """Analytic jacp/jacr of every frame == mj_jacSite / mj_jacBody at random configurations."""
+    rng = np.random.default_rng(2)
+    emb, frames, kn, p, t, q0, _ = _problem(name, rng)
+    m = emb.mj_model
+    d = mujoco.MjData(m)
+    with enable_x64(True):
+        (kn64,) = _f64(kn)
+        f = jax.jit(ik.frames)(emb.mjx_model, kn64, jnp.asarray(q0))
+        d.qpos[:] = q0
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        for k, (kind, nm) in enumerate(frames):
+            jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+            if kind == "site":
+                mujoco.mj_jacSite(m, d, jp, jr, m.site(nm).id)
+            else:
+                mujoco.mj_jacBody(m, d, jp, jr, m.body(nm).id)
+            np.testing.assert_allclose(np.asarray(f.jacp[k]), jp, atol=1e-10)
+            np.testing.assert_allclose(np.asarray(f.jacr[k]), jr, atol=1e-10)
+
+
+@pytest.mark.parametrize("name", ["franka_umi", "franka_hand"])
+def test_error_jacobian_matches_finite_differences(name):
+    """d e_k / d q (Mink's frame-task Jacobian) == central differences of the SE(3) log error."""
+    rng = np.random.default_rng(3)
+    emb, frames, kn, p, t, q0, _ = _problem(name, rng)
+    with enable_x64(True):
+        kn64, t64 = _f64(kn, t)
+        m = emb.mjx_model
+
+        def err(q):
+            return ik.frame_errors(ik.frames(m, kn64, q), t64.pos, t64.rot)
+
+        e_fn = jax.jit(lambda q: err(q)[0])
+        _, J = jax.jit(err)(jnp.asarray(q0))
+        h = 1e-6
+        cols = []
+        for j in range(len(q0)):
+            dq = np.zeros_like(q0)
+            dq[j] = h
+            cols.append((np.asarray(e_fn(jnp.asarray(q0 + dq))) - np.asarray(e_fn(jnp.asarray(q0 - dq)))) / (2 * h))
+        J_fd = np.stack(cols, axis=-1)  # (k, 6, nv)
+        np.testing.assert_allclose(np.asarray(J), J_fd, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- the box QP
+
+
+def test_box_qp_matches_daqp():
+    import qpsolvers
+
+    rng = np.random.default_rng(4)
+    with enable_x64(True):
+        f = jax.jit(ik.box_qp)
+        n_active = 0
+        for n in (7, 9, 17):
+            for _ in range(10):
+                A = rng.normal(size=(n, n))
+                H = A @ A.T / n + 0.05 * np.eye(n)
+                c = rng.normal(size=n)
+                lo, hi = -rng.uniform(0.0, 0.5, n), rng.uniform(0.0, 0.5, n)
+                ref = qpsolvers.solve_qp(H, c, lb=lo, ub=hi, solver="daqp")
+                x = np.asarray(f(jnp.asarray(H), jnp.asarray(c), jnp.asarray(lo), jnp.asarray(hi)))
+                np.testing.assert_allclose(x, ref, atol=1e-8)
+                assert np.all(x >= lo) and np.all(x <= hi)
+                n_active += int(np.sum(np.isclose(ref, lo) | np.isclose(ref, hi)))
+        assert n_active > 20  # the cases exercise the active set, not only the interior
+
+
+def test_box_qp_is_not_clipping():
+    """A coupled H where clipping the unconstrained step is wrong; the active set is right."""
+    H = np.array([[1.0, 0.9], [0.9, 1.0]])
+    c = np.array([-2.0, 0.0])
+    lo, hi = np.array([-1.0, -1.0]), np.array([0.5, 1.0])
+    with enable_x64(True):
+        x = np.asarray(ik.box_qp(*map(jnp.asarray, (H, c, lo, hi))))
+    # x0 at its bound 0.5, then x1 minimizes 1/2 x1^2 + 0.9 * 0.5 x1 -> -0.45
+    np.testing.assert_allclose(x, [0.5, -0.45], atol=1e-12)
+    clipped = np.clip(np.linalg.solve(H, -c), lo, hi)
+    assert np.abs(clipped - x).max() > 0.5
+
+
+# ----------------------------------------------------------------------------- parity with Mink
+
+
+@pytest.mark.parametrize("name", ["franka_umi", "franka_hand", "yam"])
+def test_iterates_match_mink(name):
+    """Same tasks, same start, 25 iterations: our q equals Mink's (float64), limits included."""
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        emb, frames, kn, p, t, q0, _ = _problem(name, rng, spread=0.6)
+        q_ref = mink_solve(emb.mj_model, frames, p, t, q0, n_iters=25)
+        with enable_x64(True):
+            kn64, p64, t64 = _f64(kn, p, t)
+            q = np.asarray(ik.solve(emb.mjx_model, kn64, p64, t64, jnp.asarray(q0), n_iters=25))
+        np.testing.assert_allclose(q, q_ref, atol=1e-8)
+
+
+def test_converged_objective_and_errors_match_mink():
+    """Run both to convergence: objective <= Mink's + 1 %, tips <= 1 mm wherever Mink's are."""
+    rng = np.random.default_rng(6)
+    for name in ("franka_umi", "franka_hand"):
+        for _ in range(2):
+            emb, frames, kn, p, t, q0, _ = _problem(name, rng, spread=0.1)
+            q_ref = mink_solve(emb.mj_model, frames, p, t, q0, n_iters=150)
+            with enable_x64(True):
+                kn64, p64, t64 = _f64(kn, p, t)
+                m = emb.mjx_model
+                q = ik.solve(m, kn64, p64, t64, jnp.asarray(q0), n_iters=150)
+                f_ours = float(ik.objective(m, kn64, p64, t64, q))
+                f_ref = float(ik.objective(m, kn64, p64, t64, jnp.asarray(q_ref)))
+                r_ours = np.asarray(ik.residuals(m, kn64, t64, q).pos[:2])
+                r_ref = np.asarray(ik.residuals(m, kn64, t64, jnp.asarray(q_ref)).pos[:2])
+            assert f_ours <= 1.01 * f_ref
+            assert np.all((r_ref > 1e-3) | (r_ours <= 1e-3))
+
+
+# ----------------------------------------------------------------------------- robustness
+
+
+def _iterates(emb, kn, p, t, q0, n):
+    def body(q, _):
+        q = ik.step(emb.mjx_model, kn, p, t, q)
+        return q, q
+
+    return jax.lax.scan(body, jnp.clip(q0, kn.q_lo, kn.q_hi), None, length=n)[1]
+
+
+def test_limits_hold_every_iteration_and_unreachable_is_best_effort():
+    """Targets 3 m away: every iterate inside the limits, finite, objective not above the start."""
+    rng = np.random.default_rng(7)
+    emb, frames, kn, p, t, q0, _ = _problem("franka_hand", rng)
+    t = t._replace(pos=t.pos + np.array([3.0, -2.0, 1.0]))
+    kn32, p32, t32 = (ik.cast(x, jnp.float32) for x in (kn, p, t))
+    qs = np.asarray(jax.jit(_iterates, static_argnums=(0, 5))(emb, kn32, p32, t32, jnp.asarray(q0, jnp.float32), 200))
+    assert np.all(np.isfinite(qs))
+    lo, hi = np.asarray(kn32.q_lo), np.asarray(kn32.q_hi)  # the limits as float32 holds them
+    assert np.all(qs >= lo) and np.all(qs <= hi)
+    f = jax.jit(ik.objective)
+    f0 = float(f(emb.mjx_model, kn32, p32, t32, jnp.asarray(q0, jnp.float32)))
+    f1 = float(f(emb.mjx_model, kn32, p32, t32, jnp.asarray(qs[-1])))
+    assert f1 < f0
+    res = ik.residuals(emb.mjx_model, kn32, t32, jnp.asarray(qs[-1]))
+    assert np.all(np.isfinite(res.pos)) and float(res.pos.min()) > 2.0  # reports how far it is
+
+
+def test_near_singular_configuration_stays_finite():
+    """Franka stretched straight (joints 2, 4, 6 aligned: a singular arm), targets just beyond reach."""
+    rng = np.random.default_rng(8)
+    emb, frames, kn, p, t, q0, _ = _problem("franka_umi", rng)
+    a = np.array([0.0, 0.0, 0.0, -0.0699, 0.0, 0.0, 0.0])  # joint4's upper limit is -0.0698
+    q0 = np.asarray(emb.qpos(a, 0.5), np.float64)
+    d = mujoco.MjData(emb.mj_model)
+    d.qpos[:] = q0
+    mujoco.mj_kinematics(emb.mj_model, d)
+    tips = [emb.mj_model.site(s).id for s in emb.tip_sites]
+    pos = t.pos.copy()
+    pos[:2] = d.site_xpos[tips] + np.array([0.0, 0.0, 0.05])  # straight up, out of reach
+    t = t._replace(pos=pos, q_posture=q0)
+    kn32, p32, t32 = (ik.cast(x, jnp.float32) for x in (kn, p, t))
+    qs = np.asarray(jax.jit(_iterates, static_argnums=(0, 5))(emb, kn32, p32, t32, jnp.asarray(q0, jnp.float32), 50))
+    assert np.all(np.isfinite(qs))
+    assert np.all(qs >= np.asarray(kn32.q_lo)) and np.all(qs <= np.asarray(kn32.q_hi))
+
+
+def test_solve_jits_once_and_batches():
+    """float32 smoke: shapes, no NaN, vmapped over a batch, one trace for new targets."""
+    rng = np.random.default_rng(9)
+    emb, frames, kn, p, t, q0, _ = _problem("yam", rng)
+    traces = []
+
+    @jax.jit
+    def batch(t, q0):
+        traces.append(1)
+        return jax.vmap(lambda tt, qq: ik.solve(emb.mjx_model, kn, p, tt, qq, n_iters=5))(t, q0)
+
+    for shift in (0.0, 0.01):
+        tb = jax.tree.map(lambda x: jnp.stack([jnp.asarray(x, jnp.float32)] * 4), t._replace(pos=t.pos + shift))
+        q = batch(tb, jnp.stack([jnp.asarray(q0, jnp.float32)] * 4))
+        assert q.shape == (4, emb.nq) and q.dtype == jnp.float32
+        assert np.all(np.isfinite(np.asarray(q)))
+    assert len(traces) == 1
+
+
+def test_kin_rejects_bad_names():
+    m = robots.load("franka_umi").mj_model
+    with pytest.raises(ValueError, match="no site named 'nope'"):
+        ik.kin(m, [("site", "nope")])
+    with pytest.raises(ValueError, match="'site' or 'body'"):
+        ik.kin(m, [("geom", "x")])
