@@ -94,6 +94,12 @@ class VideoReader:
         self.max_open = max_open
         self._local = threading.local()
 
+    def __getstate__(self) -> dict:  # picklable for grain's worker processes: captures stay behind
+        return {"max_open": self.max_open}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["max_open"])
+
     def _captures(self) -> OrderedDict:
         if not hasattr(self._local, "caps"):
             self._local.caps = OrderedDict()
@@ -171,6 +177,7 @@ class LeRobotWriter:
         self.tasks: dict[str, int] = {}
         self.features: dict[str, dict] = {}
         self.n_frames = 0
+        self.extra_info: dict = {}  # extra keys for meta/info.json (e.g. how a synthetic set was made)
 
     def add_episode(self, columns: dict[str, np.ndarray], videos: dict[str, np.ndarray], task: str) -> int:
         e = len(self.episodes)
@@ -209,7 +216,7 @@ class LeRobotWriter:
             "total_tasks": len(self.tasks), "total_videos": n_videos * len(self.episodes),
             "total_chunks": chunk_of(max(len(self.episodes) - 1, 0)) + 1, "chunks_size": CHUNKS_SIZE,
             "splits": {"train": f"0:{len(self.episodes)}"}, "data_path": DATA_PATH, "video_path": VIDEO_PATH,
-            "features": self.features,
+            "features": self.features, **self.extra_info,
         }
         (meta / "info.json").write_text(json.dumps(info, indent=2))
         _write_jsonl(meta / "episodes.jsonl", self.episodes)

@@ -26,8 +26,9 @@ frames (grain's reader threads decode in parallel; opencv releases the GIL), a p
 normalizes and tokenizes, `Batch`, and a per-batch map letterboxes on the CPU device (so a GPU
 host never ships raw frames to the accelerator here). Per-frame choices (which exterior camera,
 which of DROID's up to three instructions) are a hash of (seed, frame): fixed across epochs.
-The iterator's `get_state()` / `set_state()` (bytes) resume exactly; orbax can store it with
-`grain.checkpoint.CheckpointSave(loader_iterator)`.
+The iterator's `get_state()` (a JSON-able dict) / `set_state(dict)` resume exactly, given the
+same DataConfig (worker_count included: grain splits records over workers, so the order
+depends on it).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import json
 from pathlib import Path
 
 import grain
@@ -167,9 +169,32 @@ class Loader:
     norm_stats: nrm.NormStats
     batch_size: int  # per process
 
-    def __iter__(self):
-        """A `grain.DataLoaderIterator`: next() -> batch dict; get_state() / set_state(bytes)."""
-        return iter(self.data_loader)
+    def __iter__(self) -> "LoaderIterator":
+        return LoaderIterator(iter(self.data_loader))
+
+
+class LoaderIterator:
+    """next() -> contract batch; get_state() -> a JSON-able dict; set_state(dict) resumes exactly.
+
+    The state is grain's (sampler position per worker, plus the sampler's and data source's
+    `repr`, which grain checks on restore: a state from another split, seed, worker count or
+    episode set is refused). `grain_iterator` is the underlying `grain.DataLoaderIterator`.
+    """
+
+    def __init__(self, grain_iterator):
+        self.grain_iterator = grain_iterator
+
+    def __iter__(self) -> "LoaderIterator":
+        return self
+
+    def __next__(self) -> dict:
+        return next(self.grain_iterator)
+
+    def get_state(self) -> dict:
+        return json.loads(self.grain_iterator.get_state())
+
+    def set_state(self, state: dict | bytes) -> None:
+        self.grain_iterator.set_state(state if isinstance(state, bytes) else json.dumps(state, indent=4).encode())
 
 
 def make_loader(config: DataConfig, split: str = "train", *, shuffle: bool | None = None,

@@ -256,22 +256,58 @@ def make_episode(emb: Embodiment, rng: np.random.Generator, speed: float = 1.0, 
             "grasp_target": grasp, "t_grasp": sum(lens[:3]) - 1}  # tips reach grasp_target at frame t_grasp
 
 
+def _render_one(args) -> dict:
+    """Episode i of a dataset seeded `seed` (its own generator: serial and parallel runs agree)."""
+    from cloak_jax import robots
+
+    seed, i, speed, fail_prob = args
+    return make_episode(robots.load(robots.SOURCE), np.random.default_rng([seed, i]), speed=speed, fail_prob=fail_prob)
+
+
 def generate(root: Path, n_episodes: int, seed: int = 0, speed: float = 1.0, fail_prob: float = 0.15,
-             progress: bool = True, emb: Embodiment | None = None) -> Path:
+             workers: int = 0, progress: bool = True) -> Path:
     """Write `n_episodes` synthetic episodes to `root` (LeRobot layout) and their norm stats.
 
-    speed: phase-length factor (1.0: ~85 frames = 5.7 s per episode; 0.4: ~36 frames).
-    Returns root. Norm stats (train split, default split) go to <root>/meta/norm_stats.json.
+    speed: phase-length factor (1.0: 77 frames = 5.1 s per episode; 0.4: 30 frames).
+    workers: processes rendering episodes in parallel (0: this process); the result does not
+    depend on it. Norm stats (train split, default split) go to <root>/meta/norm_stats.json.
     """
-    from cloak_jax import robots
     from cloak_jax.data.pipeline import DataConfig, write_norm_stats
 
-    emb = emb or robots.load(robots.SOURCE)
-    rng = np.random.default_rng(seed)
-    writer = LeRobotWriter(root, FPS, robot_type=emb.name)
-    for _ in tqdm(range(n_episodes), desc="synthetic episodes", disable=not progress):
-        ep = make_episode(emb, rng, speed=speed, fail_prob=fail_prob)
-        writer.add_episode(ep["columns"], ep["videos"], ep["task"])
+    jobs = [(seed, i, speed, fail_prob) for i in range(n_episodes)]
+    writer = LeRobotWriter(root, FPS, robot_type="franka_robotiq")
+    writer.extra_info["synthetic"] = {"n_episodes": n_episodes, "seed": seed, "speed": speed, "fail_prob": fail_prob}
+    bar = tqdm(total=n_episodes, desc="synthetic episodes", disable=not progress)
+    if workers > 0:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for ep in pool.imap(_render_one, jobs):
+                writer.add_episode(ep["columns"], ep["videos"], ep["task"])
+                bar.update()
+    else:
+        for job in jobs:
+            ep = _render_one(job)
+            writer.add_episode(ep["columns"], ep["videos"], ep["task"])
+            bar.update()
+    bar.close()
     writer.close()
     write_norm_stats(DataConfig(root=str(root)))
     return Path(root)
+
+
+FIXTURE = {"n_episodes": 6, "seed": 0, "speed": 0.4, "fail_prob": 0.15}  # 30 frames each, ~10 s on a CPU
+
+
+def fixture(root: Path) -> Path:
+    """The small synthetic dataset (tests, quickstart, debug configs) at `root`, generated on first
+    use and reused while its parameters match `FIXTURE`."""
+    import json
+
+    root = Path(root)
+    info = root / "meta" / "info.json"
+    if info.is_file():
+        if json.loads(info.read_text()).get("synthetic") == FIXTURE:
+            return root
+        raise FileExistsError(f"{root} holds a different dataset than the fixture; pick another folder")
+    return generate(root, progress=False, **FIXTURE)

@@ -150,3 +150,17 @@ def test_decoded_frames_match_labels(config):
 
         band = cv2.resize(b["wrist"][i, 49:175], (64, 36), interpolation=cv2.INTER_AREA)
         assert decode_frame(band) == (int(b["episode_index"][i]), int(b["frame_index"][i]))
+
+
+def test_state_is_json_and_refuses_another_loader(config):
+    import json
+
+    it = iter(make_loader(config))
+    next(it)
+    state = json.loads(json.dumps(it.get_state()))  # survives a JSON round trip (orbax JsonSave)
+    other = iter(make_loader(dataclasses.replace(config, seed=5)))
+    with pytest.raises(ValueError, match="does not match"):
+        other.set_state(state)
+    same = iter(make_loader(config))
+    same.set_state(state)
+    np.testing.assert_array_equal(next(same)["frame_index"], next(it)["frame_index"])

@@ -62,3 +62,8 @@ def test_generated_dataset_reads_back(synthetic_root):
     b = next(iter(make_loader(DataConfig(root=str(synthetic_root), batch_size=2, max_token_len=160))))
     assert b["wrist"].shape == (2, 224, 224, 3) and (b["wrist"][:, :49] == 0).all()
     assert np.abs(b["state"]).max() < 1.5  # quantile-normalized
+
+
+def test_fixture_refuses_a_different_dataset(synthetic_root):
+    with pytest.raises(FileExistsError, match="different dataset than the fixture"):
+        synthetic.fixture(synthetic_root)

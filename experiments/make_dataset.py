@@ -1,0 +1,56 @@
+"""Generate a synthetic source-embodiment (Franka + Robotiq) dataset in DROID's LeRobot layout.
+
+    python experiments/make_dataset.py --episodes 200 --out data/sim            # the `sim` dataset
+    python experiments/make_dataset.py --episodes 200 --out data/sim --workers 8
+    python experiments/make_dataset.py --fixture --out data/fixture             # the small fixture
+
+Each episode is a MuJoCo tabletop scene with a scripted pick-and-place expert (see
+`cloak_jax.data.synthetic`), 77 frames at 15 Hz with --speed 1, wrist + one exterior camera at
+180 x 320, 15 % failed episodes (labelled, filtered by the reader). Writes <out>/ (meta/, data/,
+videos/, meta/norm_stats.json) and prints the reader's filter report.
+
+Runtime: ~2.5 s per episode per process at --speed 1 on a contended 2-core CPU with software
+(EGL/llvmpipe) rendering, i.e. 200 episodes ~8 min single-process; --workers N divides that by
+about N on N free cores. Needs MuJoCo's renderer headless: MUJOCO_GL=egl (set here by default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import cloak_jax  # noqa: E402,F401  (CPU XLA flag before jax)
+import tyro  # noqa: E402
+
+from cloak_jax.data import DataConfig, open_episodes, synthetic  # noqa: E402
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    out: str  # output folder (must not hold a dataset yet)
+    episodes: int = 200  # number of episodes
+    seed: int = 0  # dataset seed (episode i uses default_rng([seed, i]))
+    speed: float = 1.0  # phase-length factor: 1.0 = 77 frames per episode, 0.4 = 30
+    fail_prob: float = 0.15  # share of episodes whose grasp misses (labelled failed)
+    workers: int = 0  # rendering processes (0: this one); the dataset does not depend on it
+    fixture: bool = False  # write the small fixture instead (cloak_jax.data.synthetic.FIXTURE)
+
+
+def main(args: Args) -> None:
+    t0 = time.perf_counter()
+    if args.fixture:
+        root = synthetic.fixture(args.out)
+    else:
+        root = synthetic.generate(args.out, args.episodes, seed=args.seed, speed=args.speed,
+                                  fail_prob=args.fail_prob, workers=args.workers)
+    dt = time.perf_counter() - t0
+    report = open_episodes(DataConfig(root=str(root))).report
+    print(f"wrote {root} in {dt:.1f} s")
+    print(report.summary())
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
