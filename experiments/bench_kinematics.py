@@ -53,13 +53,13 @@ def main() -> None:
     a = p.parse_args()
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
-    print("| embodiment | batch | configs/s | compile s |")
-    print("|---|---:|---:|---:|")
+    print("| embodiment | batch | configs/s | ms per call | compile s |")
+    print("|---|---:|---:|---:|---:|")
     for name in a.embodiments:
         emb = robots.load(name)
         for b in a.batches:
             rate, comp = bench(emb, b, a.min_time)
-            print(f"| {name} | {b} | {rate:,.0f} | {comp:.1f} |", flush=True)
+            print(f"| {name} | {b} | {rate:,.1f} | {1e3 * b / rate:.3f} | {comp:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

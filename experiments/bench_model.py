@@ -2,8 +2,10 @@
 
 Launch (one H100, from the repo root; `pip install -e .[gpu]`):
 
-  # `small` (simulation experiments): bf16, no remat, batch 64 and 128, masked vs unmasked
-  python experiments/bench_model.py --config small --batch 64 128 --no-remat
+  # `small` (simulation experiments): bf16 + remat (its default), masked vs unmasked
+  python experiments/bench_model.py --config small --batch 64 128 256
+  # same without remat (XLA's CPU memory analysis: ~127 GiB at batch 64, so try small batches)
+  python experiments/bench_model.py --config small --batch 8 16 32 --no-remat
   # `pi05` (openpi pi05_droid shapes): bf16 + remat, batches up to the largest that fits
   python experiments/bench_model.py --config pi05 --batch 8 16 32 64 --remat --latency
   # pi05 action-chunk latency only (batch 1, 10 Euler steps, bf16 params, prefix KV cache)

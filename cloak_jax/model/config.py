@@ -273,6 +273,10 @@ register(
         action_dim=8,
         action_horizon=16,
         compute_dtype="bfloat16",
+        # Without remat, scan saves every layer's fp32 attention logits/probs: XLA's CPU memory
+        # analysis of fwd+bwd at batch 64 gives 127 GiB of temporaries; with remat 10.7 GiB
+        # (batch 128: 21.3 GiB).
+        remat=True,
     )
 )
 register(
