@@ -9,9 +9,9 @@ lowers it, opens and retreats:
   * joint-position control at 15 Hz: the action at frame t is the commanded joint target of
     frame t + 1 (+ gripper target); the arm tracks it exactly (kinematic replay: no contact
     dynamics, a grasped object is rigidly attached to the flange between close and open);
-  * waypoints are solved by a short host-side damped-least-squares IK on the tip midpoint and
-    the flange orientation (MuJoCo's `mj_jac*`), then joined by min-jerk joint interpolation
-    (`cloak_jax.ik` was not committed when this was written);
+  * waypoints (tip midpoint + gripper-down flange orientation) are solved by `cloak_jax.ik`
+    (Mink's LM iteration in JAX, all waypoints of an episode in one vmapped call, ~10 s of
+    compilation once per process on a CPU), then joined by min-jerk joint interpolation;
   * a `fail_prob` share of episodes misses the object (grasp 6-8 cm off, nothing attached) and
     is labelled `is_episode_successful = False`, as DROID's failures are;
   * each episode's wrist camera sits at the nominal `T_ee_cam` perturbed by up to `cam_trans`
@@ -26,14 +26,16 @@ to the yellow ball").
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
+import jax
 import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from cloak_jax import transforms as tf
+from cloak_jax import ik, transforms as tf
 from cloak_jax.data.lerobot import Layout, LeRobotWriter
 from cloak_jax.raster import MujocoMaskRenderer
 from cloak_jax.robots import Embodiment, compose
@@ -48,6 +50,7 @@ SHAPES = (("block", mujoco.mjtGeom.mjGEOM_BOX), ("can", mujoco.mjtGeom.mjGEOM_CY
           ("ball", mujoco.mjtGeom.mjGEOM_SPHERE))
 # phase lengths in frames at speed 1 (15 Hz): start, reach, descend, close, lift, carry, lower, open, retreat
 PHASES = (4, 14, 8, 6, 8, 16, 8, 5, 8)
+IK_ITERS = 100  # cloak_jax.ik iterations per waypoint (float32: ~0.1 mm)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,47 +102,45 @@ def scene_model(emb: Embodiment, rng: np.random.Generator, n_objects: int) -> tu
     return model, objects, plate
 
 
-class _Ik:
-    """Damped least squares on [tip-midpoint position, flange orientation] over the 7 arm joints."""
+def _flange_and_tips(emb: Embodiment, arm: np.ndarray, g: float) -> tuple[np.ndarray, np.ndarray]:
+    """(T_world_flange [4, 4], tip midpoint [3]) by MuJoCo's kinematics on the embodiment's model."""
+    m = emb.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(emb.qpos(arm, g))
+    mujoco.mj_kinematics(m, d)
+    b = m.body(emb.ee_body).id
+    mid = 0.5 * (d.site(emb.tip_sites[0]).xpos + d.site(emb.tip_sites[1]).xpos)
+    return tf.make_T(d.xmat[b].reshape(3, 3), d.xpos[b]), mid.copy()
 
-    def __init__(self, model: mujoco.MjModel, emb: Embodiment):
-        self.m, self.d, self.emb = model, mujoco.MjData(model), emb
-        self.flange = model.body(emb.ee_body).id
-        self.tips = [model.site(s).id for s in emb.tip_sites]
-        self.dofs = np.array([model.jnt_dofadr[model.joint(j).id] for j in emb.arm_joints])
 
-    def grasp_frame(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(tip midpoint [3], flange rotation [3, 3]) at a full scene qpos."""
-        self.d.qpos[:] = qpos
-        mujoco.mj_kinematics(self.m, self.d)
-        mujoco.mj_comPos(self.m, self.d)  # cdof, which mj_jac* reads
-        return (0.5 * (self.d.site_xpos[self.tips[0]] + self.d.site_xpos[self.tips[1]]),
-                self.d.xmat[self.flange].reshape(3, 3).copy())
+@functools.lru_cache(maxsize=4)
+def _ik_problem(emb: Embodiment):
+    """`cloak_jax.ik` set-up for the flange pose (float32) and its batched, jitted solve."""
+    m = emb.mj_model
+    kn = ik.kin(m, [("body", emb.ee_body)])
+    posture = np.zeros(m.nv)
+    posture[emb.arm_qadr] = 1e-2  # weak pull to the home pose (picks the redundant DOF)
+    posture[emb.gripper_qadr] = 1.0  # fingers: not part of the task, kept where they are
+    p = ik.params(1, m.nv, frame_cost=1.0, lm_damping=1e-3, posture_cost=posture, damping_cost=0.0, damping=1e-6)
+    solve = jax.jit(jax.vmap(functools.partial(ik.solve, n_iters=IK_ITERS), in_axes=(None, None, None, 0, 0)))
+    return kn, ik.cast(p, np.float32), solve
 
-    def solve(self, qpos: np.ndarray, g: float, pos: np.ndarray, R: np.ndarray, iters: int = 60) -> np.ndarray:
-        """Arm joints [7] placing the tip midpoint at `pos` with flange rotation `R`, from qpos."""
-        emb, q = self.emb, qpos.copy()
-        home = emb.arm_home()
-        arm = q[emb.arm_qadr].copy()
-        q[emb.gripper_qadr] = np.asarray(emb.gripper_q(g))  # host-side qpos fill: no jax per iteration
-        jp, jr = np.zeros((3, self.m.nv)), np.zeros((3, self.m.nv))
-        for _ in range(iters):
-            q[emb.arm_qadr] = arm
-            p, Rc = self.grasp_frame(q)
-            e = np.r_[pos - p, Rotation.from_matrix(R @ Rc.T).as_rotvec()]
-            J = np.zeros((6, len(self.dofs)))
-            for s in self.tips:
-                mujoco.mj_jacSite(self.m, self.d, jp, None, s)
-                J[:3] += 0.5 * jp[:, self.dofs]
-            mujoco.mj_jacBody(self.m, self.d, None, jr, self.flange)
-            J[3:] = jr[:, self.dofs]
-            JJ = J @ J.T + 1e-4 * np.eye(6)
-            dq = J.T @ np.linalg.solve(JJ, e)
-            dq += 0.05 * (np.eye(7) - J.T @ np.linalg.solve(JJ, J)) @ (home - arm)  # null-space pull home
-            arm = np.clip(arm + dq, emb.arm_range[:, 0], emb.arm_range[:, 1])
-            if np.linalg.norm(e) < 1e-5:
-                break
-        return arm
+
+def solve_waypoints(emb: Embodiment, arm_home: np.ndarray, mids: np.ndarray, gs: np.ndarray,
+                    R: np.ndarray) -> np.ndarray:
+    """Arm joints [k, 7] putting the tip midpoint at mids [k, 3] (gripper at gs [k]) with flange
+    rotation R [3, 3], by `cloak_jax.ik` (all k solved at once, each from the home pose)."""
+    kn, p, solve = _ik_problem(emb)
+    pos, q0 = [], []
+    for mid, g in zip(mids, gs):  # the flange target: the tip midpoint's offset in the flange frame
+        T_f, m0 = _flange_and_tips(emb, arm_home, float(g))
+        pos.append(mid - R @ (T_f[:3, :3].T @ (m0 - T_f[:3, 3])))
+        q0.append(np.asarray(emb.qpos(arm_home, float(g))))
+    q0 = np.asarray(q0, np.float32)
+    t = ik.Targets(pos=np.asarray(pos, np.float32)[:, None], rot=np.broadcast_to(R.astype(np.float32), (len(q0), 1, 3, 3)),
+                   q_posture=q0)
+    q = np.asarray(solve(emb.mjx_model, kn, p, t, q0), np.float64)
+    return q[:, emb.arm_qadr]
 
 
 def _min_jerk(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
@@ -162,7 +163,6 @@ def make_episode(emb: Embodiment, rng: np.random.Generator, speed: float = 1.0, 
     "T_ee_cam": the wrist camera's true pose [4, 4], "success", "grasp_target" [3], "t_grasp"}."""
     lay = Layout()
     model, objects, plate = scene_model(emb, rng, n_objects)
-    ik = _Ik(model, emb)
     target_i = int(rng.integers(len(objects)))
     obj = objects[target_i]
     on_plate = len(objects) == 1 or rng.uniform() < 0.6
@@ -183,7 +183,7 @@ def make_episode(emb: Embodiment, rng: np.random.Generator, speed: float = 1.0, 
     q0 = model.qpos0.copy()
     arm0 = emb.arm_home() + rng.uniform(-0.1, 0.1, 7)
     q0[: emb.nq] = np.asarray(emb.qpos(arm0, 0.0))
-    _, R_home = ik.grasp_frame(q0)
+    R_home = _flange_and_tips(emb, arm0, 0.0)[0][:3, :3]
     R = tf.rot_z(rng.uniform(-0.5, 0.5)) @ R_home
     g_close = float(np.clip(1.0 - 2 * obj.half_width / MAX_WIDTH + 0.1, 0.2, 0.95))
     grasp = obj.pos + miss + np.array([0, 0, 0.25 * obj.half_height])
@@ -193,11 +193,9 @@ def make_episode(emb: Embodiment, rng: np.random.Generator, speed: float = 1.0, 
     ways = [(grasp + [0, 0, lift], 0.0), (grasp, 0.0), (grasp, g_close), (grasp + [0, 0, lift], g_close),
             (place_p + [0, 0, lift], g_close), (place_p, g_close), (place_p, 0.0), (place_p + [0, 0, lift], 0.0)]
     lens = [max(2, int(round(n * speed))) for n in PHASES]
+    arms = solve_waypoints(emb, emb.arm_home(), np.array([w[0] for w in ways]), np.array([w[1] for w in ways]), R)
     traj = [np.r_[arm0, 0.0]] * lens[0]
-    cur_q = q0.copy()
-    for (p, g), n in zip(ways, lens[1:]):
-        arm = ik.solve(cur_q, g, p, R)
-        cur_q[: emb.nq] = np.asarray(emb.qpos(arm, g))
+    for arm, (_, g), n in zip(arms, ways, lens[1:]):
         traj.extend(_min_jerk(traj[-1], np.r_[arm, g], n))
     traj = np.asarray(traj)  # [n, 8] commanded (= tracked) state
     n = len(traj)
