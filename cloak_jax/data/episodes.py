@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -156,10 +158,12 @@ class Episodes:
         self.videos = VideoReader()
         rep = Report()
         kept: dict[int, dict] = {}
-        for row in self.meta.episodes:
+        rows = self.meta.episodes
+        with ThreadPoolExecutor(max_workers=min(16, os.cpu_count() or 1)) as pool:  # pyarrow releases the GIL
+            loaded = list(pool.map(lambda r: self._load(int(r["episode_index"]), r, table), rows))
+        for row, ep in zip(rows, loaded):
             e = int(row["episode_index"])
             rep.total += 1
-            ep = self._load(e, row, table)
             if isinstance(ep, str):
                 setattr(rep, ep, getattr(rep, ep) + 1)
                 rep.skipped[e] = ep

@@ -164,3 +164,23 @@ def test_state_is_json_and_refuses_another_loader(config):
     same = iter(make_loader(config))
     same.set_state(state)
     np.testing.assert_array_equal(next(same)["frame_index"], next(it)["frame_index"])
+
+
+def test_loader_makes_no_implicit_transfers(config):
+    import jax
+
+    it = iter(make_loader(config))
+    with jax.transfer_guard("disallow"):  # what a training loop may set around next(batch)
+        b = next(it)
+    assert b["wrist"].shape == (4, 224, 224, 3)
+
+
+def test_batch_sheet(config, tmp_path):
+    import cv2
+
+    from cloak_jax.data import batch_sheet
+
+    b = next(iter(make_loader(config)))
+    img = cv2.imread(str(batch_sheet(b, tmp_path / "sheet.png")))
+    assert img.shape == (4 * (22 + 224), 2 * 224, 3)
+    np.testing.assert_array_equal(img[22:22 + 224, :224, ::-1], b["wrist"][0])  # lossless PNG of the model input

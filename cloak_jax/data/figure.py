@@ -1,0 +1,31 @@
+"""A contact sheet of one loader batch: what the model sees (letterboxed wrist + exterior) per sample."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cloak_jax.model.tokenizer import ByteTokenizer, TextTokenizer
+
+
+def batch_sheet(batch: dict, path: Path, tokenizer: TextTokenizer | None = None, max_samples: int = 8) -> Path:
+    """Write a PNG: one row per sample (wrist | exterior, 224 px each) under a caption with the
+    episode/frame, the raw gripper g and the decoded prompt (ByteTokenizer by default)."""
+    tok = tokenizer or ByteTokenizer()
+    rows = []
+    for i in range(min(len(batch["wrist"]), max_samples)):
+        img = np.concatenate([batch["wrist"][i], batch["exterior"][i]], axis=1)
+        n = int(batch["token_mask"][i].sum())
+        text = tok.decode(batch["tokens"][i, 1:n]).split(",")[0].replace("Task: ", "")
+        cap = np.full((22, img.shape[1], 3), 255, np.uint8)
+        label = f"ep {int(batch['episode_index'][i])} t {int(batch['frame_index'][i])} g {batch['qpos_src'][i, 7]:.2f}: {text}"
+        cv2.putText(cap, label[:70], (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        rows.append(np.concatenate([cap, img], axis=0))
+    sheet = np.concatenate(rows, axis=0)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), sheet[..., ::-1]):
+        raise OSError(f"could not write {path}")
+    return path
