@@ -1,0 +1,187 @@
+"""Training configs: one frozen dataclass (`TrainConfig`) and a registry of named TOML files.
+
+Named configs live in `experiments/configs/<name>.toml`, one file per (scale, variant), e.g.
+`debug_cloak.toml`; a file sets only the fields that differ from the defaults below, and
+`[augment]` holds `AugmentConfig` fields. `get_config(name)` loads one; an unknown config name
+or an unknown field (a typo) is an error that names the closest match. The command line
+(`experiments/train.py --config NAME --field value ...`, tyro) only overrides fields.
+
+Variants (the paper's comparison, §5 and supplement "Baseline Details"):
+
+  cloak    render the source mask, augment it (roll-fill + capsules + disks), vote the patch mask
+  noaug    render the source mask, roll-fill the body pixels, vote; no capsules, no disks
+  overlap  render the source mask, add the KNOWN target's mask T(g) instead of capsules, then
+           remove disks (`cloak_jax.augment.overlap`); roll-fill on the source mask
+  nomask   no mask at all (pi0.5-DROID): the wrist image is fed as is
+
+Validation batches (every variant but nomask) get the construction step only: the rendered
+source mask (plus T(g) for overlap), no fill, no augmentation, as at deployment (paper §4.1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import json
+import os
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from cloak_jax.augment import AugmentConfig
+
+VARIANTS = ("cloak", "noaug", "overlap", "nomask")
+# Repo layout: <repo>/cloak_jax/train/config.py -> <repo>/experiments/configs.
+CONFIGS_DIR = Path(__file__).resolve().parents[2] / "experiments" / "configs"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run reads. Every field is a tyro flag (`--num-train-steps 10`)."""
+
+    name: str = "custom"  # registry name (the TOML file's stem); a checkpoint remembers it
+    variant: str = "cloak"  # one of VARIANTS (module docstring)
+    model: str = "debug"  # cloak_jax.model config name: debug | tiny | small | pi05
+    compute_dtype: str | None = None  # override the model's compute dtype (float32 | bfloat16); params stay float32
+    remat: bool | None = None  # override the model's remat (rematerialize scanned layers in backward)
+    init_weights: str | None = None  # openpi pi0.5 params dir (orbax) to start from; None: random init
+    seed: int = 0  # root PRNG seed: init, per-step noise and augmentation keys
+
+    # ---- data (cloak_jax.data; None = the built-in in-memory toy source, cloak_jax.train.source)
+    dataset_dir: str | None = None  # LeRobot-layout root (real DROID or the synthetic dataset)
+    batch_size: int = 4  # global batch (split over every device of the mesh)
+    num_val_batches: int = 2  # batches per validation (the same batches every time)
+    toy_episodes: int = 8  # toy source only: episodes to generate
+    toy_frames: int = 16  # toy source only: frames per episode
+
+    # ---- source embodiment and masks
+    source_embodiment: str = "franka_robotiq"  # cloak_jax.robots name of the data's robot
+    wrist_src_hw: tuple[int, int] = (180, 320)  # wrist frame size before letterboxing (DROID)
+    mask_dilate_px: int = 2  # dilate the rendered mask (px of the 224 frame) to absorb calibration error
+    augment: AugmentConfig = AugmentConfig()  # the paper's augmentation ranges
+    overlap_targets: tuple[str, ...] = ("franka_umi",)  # overlap only: KNOWN targets, one drawn per sample
+    overlap_keyframes: int = 5  # overlap only: target masks rendered at g = 0 .. 1 (SDF-blended)
+
+    # ---- optimizer (optax): AdamW, linear warmup then cosine decay, global-norm clipping
+    learning_rate: float = 1e-3  # peak learning rate
+    warmup_steps: int = 10  # linear warmup 0 -> learning_rate
+    decay_steps: int = 1000  # cosine decay length (incl. warmup), independent of num_train_steps
+    end_lr_frac: float = 0.1  # final lr = end_lr_frac * learning_rate
+    weight_decay: float = 1e-4  # decoupled, on >= 2-D params only
+    b1: float = 0.9  # Adam beta1
+    b2: float = 0.95  # Adam beta2
+    clip_grad_norm: float = 1.0  # global-norm clipping
+    ema_decay: float | None = None  # EMA of params (e.g. 0.99); None: no EMA
+    num_noise: int = 1  # flow-matching (noise, t) draws per example (Pi05.compute_loss)
+
+    # ---- loop, logging, checkpoints
+    num_train_steps: int = 100  # total steps; raise it and --resume to extend a run
+    log_interval: int = 1  # steps between metrics rows
+    val_interval: int = 50  # steps between validations (0: only at the end)
+    save_interval: int = 50  # steps between checkpoints (the last step is always saved)
+    keep_checkpoints: int = 2  # checkpoints kept on disk
+    checkpoint_dir: str = "out/train/custom"  # checkpoints, metrics.jsonl, loss.png
+    resume: bool = False  # continue from the latest checkpoint in checkpoint_dir
+    overwrite: bool = False  # wipe checkpoint_dir first
+    progress: bool = True  # tqdm progress bar
+
+    # ---- sharding (cloak_jax.train.sharding)
+    fsdp: int = 1  # size of the mesh's fsdp axis; the data axis gets the remaining devices
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant {self.variant!r} unknown;{_hint(self.variant, VARIANTS)} choose from {VARIANTS}")
+        if self.compute_dtype not in (None, "float32", "bfloat16"):
+            raise ValueError(f"compute_dtype must be float32, bfloat16 or None, got {self.compute_dtype!r}")
+        for f in ("batch_size", "num_train_steps", "log_interval", "save_interval", "keep_checkpoints",
+                  "fsdp", "num_noise", "decay_steps", "overlap_keyframes"):
+            if int(getattr(self, f)) < 1:
+                raise ValueError(f"TrainConfig.{f} must be >= 1, got {getattr(self, f)}")
+        if self.warmup_steps < 0 or self.warmup_steps >= self.decay_steps:
+            raise ValueError(f"need 0 <= warmup_steps < decay_steps, got {self.warmup_steps}, {self.decay_steps}")
+        if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in (0, 1) or None, got {self.ema_decay}")
+        if self.mask_dilate_px < 0:
+            raise ValueError(f"mask_dilate_px must be >= 0, got {self.mask_dilate_px}")
+        if self.resume and self.overwrite:
+            raise ValueError("--resume and --overwrite contradict each other: pick one")
+
+    def replace(self, **kw) -> TrainConfig:
+        return dataclasses.replace(self, **kw)
+
+    def model_config(self):
+        """The `cloak_jax.model.ModelConfig` this run trains (with the dtype/remat overrides)."""
+        from cloak_jax.model import get_config as get_model_config
+
+        cfg = get_model_config(self.model)
+        over = {k: v for k, v in (("compute_dtype", self.compute_dtype), ("remat", self.remat)) if v is not None}
+        return cfg.replace(**over) if over else cfg
+
+    def fingerprint(self) -> dict[str, Any]:
+        """Fields that determine the training trajectory; a checkpoint must agree on all of them.
+
+        Left out: fields that only say how long to run, how often to log/validate/save, where to
+        write, and how to shard (sharding changes results only within float tolerance).
+        """
+        d = dataclasses.asdict(self)
+        for f in _RUN_ONLY_FIELDS:
+            d.pop(f)
+        return json.loads(json.dumps(d))  # tuples -> lists, as they come back from JSON
+
+    def fingerprint_hash(self) -> str:
+        return hashlib.sha256(json.dumps(self.fingerprint(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+_RUN_ONLY_FIELDS = ("num_train_steps", "log_interval", "val_interval", "save_interval", "keep_checkpoints",
+                    "checkpoint_dir", "resume", "overwrite", "progress", "fsdp", "num_val_batches")
+
+
+def _hint(name: str, choices) -> str:
+    close = difflib.get_close_matches(name, list(choices), n=1, cutoff=0.0)
+    return f" did you mean {close[0]!r}?" if close else ""
+
+
+def config_names(configs_dir: str | os.PathLike = CONFIGS_DIR) -> list[str]:
+    """Names of the TOML configs in `configs_dir`."""
+    return sorted(p.stem for p in Path(configs_dir).glob("*.toml"))
+
+
+def from_dict(d: dict[str, Any], name: str, source: str = "<dict>") -> TrainConfig:
+    """Build a TrainConfig from a (TOML) dict; unknown keys are errors naming the closest field."""
+    d = dict(d)
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    aug_fields = {f.name for f in dataclasses.fields(AugmentConfig)}
+    for k in d:
+        if k not in fields:
+            raise ValueError(f"{source}: unknown field {k!r};{_hint(k, fields)} (TrainConfig fields: {sorted(fields)})")
+    aug = d.pop("augment", {})
+    for k in aug:
+        if k not in aug_fields:
+            raise ValueError(f"{source}: unknown [augment] field {k!r};{_hint(k, aug_fields)}")
+    aug = AugmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in aug.items()})
+    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    if "name" in d and d["name"] != name:
+        raise ValueError(f"{source}: name = {d['name']!r} but the file is {name!r}.toml; drop the name field")
+    d["name"] = name
+    d.setdefault("checkpoint_dir", f"out/train/{name}")
+    return TrainConfig(**d, augment=aug)
+
+
+def get_config(name: str, configs_dir: str | os.PathLike = CONFIGS_DIR) -> TrainConfig:
+    """Load a named config (`<configs_dir>/<name>.toml`) or a path to a .toml file.
+
+    A typo in the name raises ValueError naming the closest config.
+    """
+    path = Path(name)
+    if path.suffix == ".toml":
+        if not path.is_file():
+            raise FileNotFoundError(f"config file {path} does not exist")
+    else:
+        path = Path(configs_dir) / f"{name}.toml"
+        if not path.is_file():
+            names = config_names(configs_dir)
+            raise ValueError(f"unknown train config {name!r};{_hint(name, names)} known: {names}")
+    with open(path, "rb") as f:
+        d = tomllib.load(f)
+    return from_dict(d, path.stem, str(path))

@@ -1,0 +1,195 @@
+"""The training loop: data -> jitted step -> metrics, validation, checkpoints, loss curve.
+
+`train(config)` runs `config.num_train_steps` steps (resuming from the latest checkpoint with
+`config.resume`) and returns the metrics rows it wrote. Outputs in `config.checkpoint_dir`:
+checkpoints (`checkpoint.py`), `metrics.jsonl` (one row per logged step: {"step", "loss",
+"grad_norm", "lr", "mask_frac"} plus {"val_loss", "val_action_mse"} at validation steps;
+"step" counts updates done, 0 = before training) and `loss.png`.
+
+Exact resume: the step's keys depend only on the step number, the iterator state is restored
+with the train state, and rows of `metrics.jsonl` past the restored step (written by a killed
+run after its last save) are dropped, so an interrupted run's curve and final parameters equal
+an uninterrupted one's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import jax
+import numpy as np
+
+from cloak_jax.train import sharding
+from cloak_jax.train.checkpoint import Checkpointer, prepare_dir
+from cloak_jax.train.config import TrainConfig
+from cloak_jax.train.masks import MaskPipeline
+from cloak_jax.train.step import (STEP_KEYS, abstract_state, check_batch, init_state, make_eval_step,
+                                  make_optimizer, make_train_step, rng_streams)
+
+METRICS_FILE = "metrics.jsonl"
+
+
+@dataclasses.dataclass
+class Data:
+    """What the loop needs from a data source.
+
+    train: iterator of batches with grain's `get_state()` / `set_state(dict)`.
+    val: the fixed validation batches (evaluated with the same keys every time).
+    extra: JSON kept with every checkpoint (e.g. normalization statistics).
+    """
+
+    train: Iterator[dict]
+    val: list[dict]
+    extra: dict = dataclasses.field(default_factory=dict)
+
+
+def make_data(config: TrainConfig, model_config) -> Data:
+    """The config's data: the toy in-memory source (dataset_dir None) or `cloak_jax.data`."""
+    if config.dataset_dir is None:
+        from cloak_jax.train.source import ArrayIterator, toy_frames
+
+        n_val = max(1, config.toy_episodes // 4)  # the last episodes are held out
+        frames = toy_frames(config.toy_episodes + n_val, config.toy_frames, max_token_len=model_config.max_token_len,
+                            src_hw=config.wrist_src_hw, embodiment=config.source_embodiment, seed=config.seed,
+                            paint_gripper=config.variant != "nomask")
+        is_val = frames["episode_index"] >= config.toy_episodes
+        train = {k: v[~is_val] for k, v in frames.items()}
+        val = ArrayIterator({k: v[is_val] for k, v in frames.items()}, config.batch_size, shuffle=False)
+        return Data(ArrayIterator(train, config.batch_size, seed=config.seed),
+                    [next(val) for _ in range(config.num_val_batches)])
+    from cloak_jax.train import data_adapter
+
+    return data_adapter.make_data(config, model_config)
+
+
+def _read_rows(path: Path, upto: int) -> list[dict]:
+    if not path.exists():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in rows if r["step"] <= upto]
+
+
+def _write_rows(path: Path, rows: list[dict]) -> None:
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def plot_losses(rows: list[dict], out: Path, title: str) -> None:
+    """loss.png: training loss per logged step and validation loss at validation steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+    tr = [(r["step"], r["loss"]) for r in rows if "loss" in r]
+    va = [(r["step"], r["val_loss"]) for r in rows if "val_loss" in r]
+    if tr:
+        ax.plot(*zip(*tr), lw=1, label="train loss")
+    if va:
+        ax.plot(*zip(*va), "o-", lw=1.5, label="val loss")
+    ax.set_xlabel("step")
+    ax.set_ylabel("flow-matching loss")
+    ax.set_yscale("log")
+    ax.set_title(title, fontsize=9)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def train(config: TrainConfig, data: Data | None = None, devices=None) -> list[dict]:
+    """Run (or resume) training; return every metrics row of the run so far (see module doc)."""
+    model_config = config.model_config()
+    path = prepare_dir(config)
+    ckpt = Checkpointer(path, config.keep_checkpoints)
+    mesh = sharding.make_mesh(config.fsdp, devices)
+    if config.batch_size % mesh.devices.size:
+        raise ValueError(f"batch_size {config.batch_size} must be a multiple of the {mesh.devices.size} devices")
+    tx = make_optimizer(config)
+    graphdef, abstract = abstract_state(config, model_config, tx)
+    state_sh = sharding.state_shardings(abstract, mesh)
+    batch_sh = sharding.batch_sharding(mesh)
+    pipeline = MaskPipeline(config, model_config.vit.image_size, model_config.vit.patch_size)
+    data = make_data(config, model_config) if data is None else data
+
+    start = ckpt.latest_step() if config.resume else None
+    if start is not None:
+        target = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, state_sh)
+        state, data_state, _ = ckpt.restore(start, target)
+        data.train.set_state(data_state)
+    else:
+        start = 0
+        _, state = init_state(config, model_config, tx)
+        state = jax.device_put(state, state_sh)
+    metrics_path = path / METRICS_FILE
+    rows = _read_rows(metrics_path, upto=start)
+    _write_rows(metrics_path, rows)
+
+    step_fn = make_train_step(config, model_config, graphdef, tx, pipeline, state_sharding=state_sh,
+                              batch_sharding=batch_sh)
+    eval_fn = make_eval_step(config, model_config, graphdef, pipeline)
+    val_key = rng_streams(config.seed)["val"]
+    val_batches = [sharding.shard_batch(check_batch(b, model_config, config.batch_size), mesh) for b in data.val]
+
+    def validate(state) -> dict[str, float]:
+        params = state.ema if state.ema is not None else state.params
+        ms = [eval_fn(params, jax.random.fold_in(val_key, i), b) for i, b in enumerate(val_batches)]
+        return {k: float(np.mean([jax.device_get(m[k]) for m in ms])) for k in ms[0]} if ms else {}
+
+    def log(row: dict) -> None:
+        rows.append(row)
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    if start == 0 and val_batches:
+        log({"step": 0, **validate(state)})
+    bar = None
+    if config.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.num_train_steps, initial=start, desc=config.name, unit="step", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    for s in range(start + 1, config.num_train_steps + 1):
+        batch = sharding.shard_batch(check_batch(next(data.train), model_config, config.batch_size), mesh)
+        state, metrics = step_fn(state, batch)
+        last = s == config.num_train_steps
+        row: dict[str, Any] = {}
+        if s % config.log_interval == 0 or last:
+            row = {"step": s, **{k: float(v) for k, v in jax.device_get(metrics).items()}}
+        if (config.val_interval and s % config.val_interval == 0) or last:
+            row = {"step": s, **row, **validate(state)}
+        if row:
+            row["time_s"] = round(time.perf_counter() - t0, 3)
+            log(row)
+            if bar is not None:
+                bar.set_postfix({k: f"{row[k]:.4f}" for k in ("loss", "val_loss") if k in row})
+        if s % config.save_interval == 0 or last:
+            ckpt.save(s, state, data.train.get_state(), data.extra)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    ckpt.close()
+    plot_losses(rows, path / "loss.png", f"{config.name} ({config.variant}, model {config.model})")
+    return rows
+
+
+def load_params(config: TrainConfig, step: int | None = None, ema: bool = True):
+    """(graphdef, params) of a checkpoint of `config` (latest step by default; EMA if kept)."""
+    model_config = config.model_config()
+    tx = make_optimizer(config)
+    graphdef, abstract = abstract_state(config, model_config, tx)
+    ckpt = Checkpointer(Path(config.checkpoint_dir).resolve(), config.keep_checkpoints)
+    step = ckpt.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint in {config.checkpoint_dir}")
+    state, _, _ = ckpt.restore(step, abstract)
+    ckpt.close()
+    return graphdef, (state.ema if ema and state.ema is not None else state.params)
+
+
+__all__ = ["Data", "STEP_KEYS", "load_params", "make_data", "plot_losses", "train"]

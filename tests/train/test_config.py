@@ -1,0 +1,64 @@
+"""Train configs: every named TOML loads, typos name the closest match, fingerprints."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from cloak_jax.train import VARIANTS, TrainConfig, config_names, get_config
+from cloak_jax.train.config import from_dict
+
+
+def test_every_named_config_loads_and_each_variant_has_a_debug_config():
+    names = config_names()
+    assert names, "experiments/configs/ has no TOML configs"
+    for n in names:
+        cfg = get_config(n)
+        assert cfg.name == n and cfg.variant in VARIANTS
+        cfg.model_config()  # the model name resolves
+    for v in VARIANTS:
+        assert get_config(f"debug_{v}").variant == v
+
+
+def test_config_name_typo_suggests_the_closest():
+    with pytest.raises(ValueError, match="did you mean 'debug_cloak'"):
+        get_config("debug_clok")
+
+
+def test_unknown_field_suggests_the_closest(tmp_path):
+    with pytest.raises(ValueError, match="did you mean 'learning_rate'"):
+        from_dict({"learnin_rate": 1e-3}, "x")
+    with pytest.raises(ValueError, match="did you mean 'disk_radius_px'"):
+        from_dict({"augment": {"disk_radius": [8, 16]}}, "x")
+    with pytest.raises(ValueError, match="did you mean 'overlap'"):
+        TrainConfig(variant="overlapp")
+    p = tmp_path / "mine.toml"
+    p.write_text('variant = "noaug"\nbatch_sise = 8\n')
+    with pytest.raises(ValueError, match="batch_sise.*did you mean 'batch_size'"):
+        get_config(str(p))
+
+
+def test_toml_overrides_and_nested_augment(tmp_path):
+    p = tmp_path / "mine.toml"
+    p.write_text('variant = "overlap"\noverlap_targets = ["franka_umi", "yam"]\n[augment]\nn_disks = [0, 3]\n')
+    cfg = get_config(str(p))
+    assert cfg.name == "mine" and cfg.overlap_targets == ("franka_umi", "yam")
+    assert cfg.augment.n_disks == (0, 3) and cfg.augment.n_capsules == (1, 2)  # the rest: paper defaults
+
+
+def test_fingerprint_ignores_run_length_and_io_only():
+    a = get_config("debug_cloak")
+    assert a.fingerprint() == a.replace(num_train_steps=7, checkpoint_dir="/x", resume=True, save_interval=3).fingerprint()
+    for change in ({"learning_rate": 2e-3}, {"variant": "noaug"}, {"seed": 1}, {"name": "other"}):
+        assert a.fingerprint() != a.replace(**change).fingerprint(), change
+
+
+def test_bad_values_are_named():
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig(batch_size=0)
+    with pytest.raises(ValueError, match="resume and --overwrite"):
+        TrainConfig(resume=True, overwrite=True)
+    with pytest.raises(ValueError, match="compute_dtype"):
+        TrainConfig(compute_dtype="fp16")
+    assert dataclasses.is_dataclass(TrainConfig)

@@ -1,0 +1,131 @@
+"""Training masks: the rendered source masks are the rasterizer's, augmentation only touches
+what it should, and the patch masks reach the model through the jitted train step."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cloak_jax import augment, raster, robots
+from cloak_jax.letterbox import letterbox_band, letterbox_intrinsics
+from cloak_jax.model import Batch
+from cloak_jax.train import MaskPipeline, get_config, init_state, make_optimizer, make_train_step
+from cloak_jax.train.step import STEP_KEYS, model_batch
+
+from .conftest import take
+
+
+@functools.lru_cache
+def pipeline(variant):
+    return MaskPipeline(get_config(f"debug_{variant}"))
+
+
+def from_source(variant, train):
+    """The variant's augmentation of given source masks, jitted (no rendering to compile)."""
+    p = pipeline(variant)
+    return jax.jit(lambda k, w, m, g: p.from_source(k, w, m, g, train=train))
+
+
+def reference_masks(batch, dilate_px):
+    """The rasterizer called directly, at intrinsics letterboxed by hand, cut to the band."""
+    emb = robots.load("franka_robotiq")
+    K = letterbox_intrinsics(emb.wrist_camera.K(180, 320), 180, 320, 224, 224)
+    q = emb.qpos(batch["qpos_src"][:, :7], batch["qpos_src"][:, 7])
+    m = np.asarray(raster.render_mask(emb, q, batch["T_ee_cam"], K, 224, 224, dilate_px))
+    return m & np.asarray(letterbox_band(180, 320, 224, 224))
+
+
+@functools.lru_cache
+def full_pipeline():
+    """The cloak pipeline with rendering, jitted once: (train, validation) outputs."""
+    p = pipeline("cloak")
+    return jax.jit(lambda k, w, q, T: (p(k, w, q, T, train=True), p(k, w, q, T, train=False)))
+
+
+def test_cloak_source_masks_are_the_rasterizers(toy):
+    """The whole pipeline, jitted (render inside): train and validation outputs of one batch."""
+    b = take(toy, [0, 5, 9, 20])
+    tr, ev = full_pipeline()(jax.random.key(0), b["wrist"], b["qpos_src"], b["T_ee_cam"])
+    ref = reference_masks(b, get_config("debug_cloak").mask_dilate_px)
+    assert ref.any(axis=(1, 2)).all(), "every toy frame shows the gripper"
+    for out in (tr, ev):
+        np.testing.assert_array_equal(np.asarray(out.source_mask), ref)
+        np.testing.assert_array_equal(np.asarray(out.patch_mask), np.asarray(augment.patch_mask(out.mask, 14)))
+    # training: roll-fill only inside the source mask, and the mask was augmented
+    outside = ~ref[..., None]
+    np.testing.assert_array_equal(np.where(outside, np.asarray(tr.wrist), 0), np.where(outside, b["wrist"], 0))
+    assert (np.asarray(tr.mask) != ref).any() and not np.array_equal(np.asarray(tr.wrist), b["wrist"])
+    # validation: construction only, as at deployment
+    np.testing.assert_array_equal(np.asarray(ev.mask), ref)
+    np.testing.assert_array_equal(np.asarray(ev.wrist), b["wrist"])
+
+
+def test_cloak_augmentation_is_the_augment_kernel_with_per_sample_keys(toy):
+    b = take(toy, [1, 2, 3, 4])
+    key = jax.random.key(3)
+    ref = reference_masks(b, get_config("debug_cloak").mask_dilate_px)
+    f = from_source("cloak", True)
+    out = f(key, b["wrist"], ref, b["qpos_src"][:, 7])
+    img, mask = augment.augment_batch(jax.random.split(key, 4), jnp.asarray(b["wrist"]), jnp.asarray(ref))
+    np.testing.assert_array_equal(np.asarray(out.mask), np.asarray(mask))
+    np.testing.assert_array_equal(np.asarray(out.wrist), np.asarray(img))
+    other = f(jax.random.key(4), b["wrist"], ref, b["qpos_src"][:, 7])
+    assert (np.asarray(other.mask) != np.asarray(out.mask)).any(), "different keys, different augmentations"
+
+
+def test_noaug_and_nomask(toy):
+    b = take(toy, [0, 6, 12, 18])
+    ref = reference_masks(b, get_config("debug_noaug").mask_dilate_px)
+    out = from_source("noaug", True)(jax.random.key(0), b["wrist"], ref, b["qpos_src"][:, 7])
+    np.testing.assert_array_equal(np.asarray(out.mask), ref)  # the bare source mask
+    changed = np.asarray(out.wrist) != b["wrist"]
+    assert changed.any() and not (changed & ~ref[..., None]).any()  # roll-filled inside M only
+    none = from_source("nomask", True)(jax.random.key(0), b["wrist"], ref, b["qpos_src"][:, 7])
+    assert not np.asarray(none.patch_mask).any() and np.array_equal(np.asarray(none.wrist), b["wrist"])
+
+
+def test_overlap_masks_contain_the_known_target(toy):
+    b = take(toy, [2, 7, 15, 23])
+    p = pipeline("overlap")
+    g = b["qpos_src"][:, 7]
+    targets = np.stack([np.asarray(augment.target_mask(jnp.asarray(p.target_sdfs[0]), gg)) for gg in g])
+    assert targets.any(axis=(1, 2)).all()
+    ref = reference_masks(b, get_config("debug_overlap").mask_dilate_px)
+    ev = from_source("overlap", False)(jax.random.key(0), b["wrist"], ref, g)
+    np.testing.assert_array_equal(np.asarray(ev.mask), ref | targets)  # one target: M u T(g)
+    tr = from_source("overlap", True)(jax.random.key(0), b["wrist"], ref, g)
+    # training: (M u T(g)) minus disks -- never more than M u T(g), and disks removed something
+    assert not (np.asarray(tr.mask) & ~(ref | targets)).any()
+    assert (np.asarray(tr.mask) != (ref | targets)).any()
+
+
+def test_patch_masks_reach_the_model_through_the_jitted_step(toy):
+    """The step's loss equals the model's loss on the pipeline's masked batch, not the unmasked one."""
+    cfg = get_config("debug_cloak")
+    mcfg = cfg.model_config()
+    tx = make_optimizer(cfg)
+    graphdef, state = init_state(cfg, mcfg, tx)
+    state = jax.tree.map(lambda x: x + 0.05 * jnp.sin(jnp.arange(x.size).reshape(x.shape)) if x.dtype == jnp.float32
+                         else x, state)  # break the zero-init gates: every path live
+    b = take(toy, [0, 3, 8, 16])
+    batch = {k: jnp.asarray(b[k]) for k in STEP_KEYS}
+    # the step's keys, as documented in cloak_jax.train.step: fold_in(train key, step) -> (noise, mask)
+    k_noise, k_mask = jax.random.split(jax.random.fold_in(state.rng, state.step))
+    wm = full_pipeline()(k_mask, batch["wrist"], batch["qpos_src"], batch["T_ee_cam"])[0]
+    assert np.asarray(wm.patch_mask).any()
+    mb = model_batch(mcfg, batch, wm)
+    unmasked = Batch(observation=mb.observation.replace(
+        patch_masks={c: jnp.zeros_like(m) for c, m in mb.observation.patch_masks.items()}), actions=mb.actions)
+    from flax import nnx
+
+    loss = jax.jit(lambda p, k, x: nnx.merge(graphdef, p).compute_loss(k, x))
+    want, without = float(loss(state.params, k_noise, mb)), float(loss(state.params, k_noise, unmasked))
+    step = make_train_step(cfg, mcfg, graphdef, tx, pipeline("cloak"))
+    _, metrics = step(state, batch)
+    assert float(metrics["loss"]) == pytest.approx(want, rel=1e-6)
+    assert abs(want - without) > 1e-4, "masking must change the loss for this test to mean anything"
+    assert float(metrics["mask_frac"]) == pytest.approx(float(np.mean(np.asarray(wm.patch_mask))))
