@@ -9,9 +9,11 @@ Each episode is a MuJoCo tabletop scene with a scripted pick-and-place expert (s
 180 x 320, 15 % failed episodes (labelled, filtered by the reader). Writes <out>/ (meta/, data/,
 videos/, meta/norm_stats.json) and prints the reader's filter report.
 
-Runtime: ~2.5 s per episode per process at --speed 1 on a contended 2-core CPU with software
-(EGL/llvmpipe) rendering, i.e. 200 episodes ~8 min single-process; --workers N divides that by
-about N on N free cores. Needs MuJoCo's renderer headless: MUJOCO_GL=egl (set here by default).
+Runtime: ~11 s once per process (compiling the batched `cloak_jax.ik` solve), then ~2 s of CPU
+per episode at --speed 1 (77 frames, 154 software-GL renders); measured: 8 episodes in 55 s wall
+on a 2-core CPU shared with other jobs (load ~8). So 200 episodes ~7 min of CPU; --workers N
+divides the per-episode part by about N on N free cores. MuJoCo renders headless with
+MUJOCO_GL=egl (set here by default). Output size: ~0.6 MB per episode.
 """
 
 from __future__ import annotations

@@ -100,13 +100,14 @@ def split_episodes(episode_indices, val_fraction: float = 0.05, seed: int = 0) -
 
 @dataclasses.dataclass
 class Report:
-    """What the filters did: episode counts (and which episodes, for the small ones)."""
+    """What the filters did: episode counts, and the reason each skipped episode was dropped."""
 
     total: int = 0
     failed: int = 0  # success label False
     uncalibrated: int = 0  # no table row, or status != "ok"
     outlier: int = 0  # table says outlier
     nonfinite: int = 0  # NaN/inf in state, actions or T_ee_cam
+    empty: int = 0  # no frames
     train: int = 0
     val: int = 0
     train_frames: int = 0
@@ -192,6 +193,8 @@ class Episodes:
                                     f"from meta/episodes.jsonl")
         t = pq.read_table(path, columns=[c for c in cols if c in pq.read_schema(path).names])
         n = t.num_rows
+        if n == 0:
+            return "empty"
         if lay.success in t.column_names and not bool(t.column(lay.success)[0].as_py()):
             return "failed"
         if table is not None:
