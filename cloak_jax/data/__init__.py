@@ -21,12 +21,21 @@ from cloak_jax.data.episodes import (
 )
 from cloak_jax.data.figure import batch_sheet
 from cloak_jax.data.lerobot import Layout, LeRobotWriter, VideoReader, read_meta
-from cloak_jax.data.normalization import Stats, compute_norm_stats, load_norm_stats, normalize, save_norm_stats, unnormalize
+from cloak_jax.data.normalization import (
+    Stats,
+    compute_norm_stats,
+    load_norm_stats,
+    normalize,
+    save_norm_stats,
+    stats_from_json,
+    stats_to_json,
+    unnormalize,
+)
 from cloak_jax.data.pipeline import BATCH_KEYS, DataConfig, Loader, make_loader, open_episodes, write_norm_stats
 
 __all__ = [
     "ACTION_HORIZON", "BATCH_KEYS", "CalibrationRow", "DataConfig", "Episodes", "Layout", "LeRobotWriter", "Loader",
     "Report", "Stats", "VideoReader", "batch_sheet", "compute_norm_stats", "load_norm_stats", "make_loader", "normalize",
-    "open_episodes", "read_calibration_table", "read_meta", "save_norm_stats", "split_episodes", "unnormalize",
+    "open_episodes", "read_calibration_table", "read_meta", "save_norm_stats", "split_episodes", "stats_from_json", "stats_to_json", "unnormalize",
     "write_norm_stats",
 ]

@@ -57,10 +57,29 @@ def default_path(root: Path) -> Path:
     return Path(root) / "meta" / "norm_stats.json"
 
 
+def stats_to_json(stats: NormStats) -> dict:
+    """openpi's layout {"norm_stats": {"state": {...}, "actions": {...}}} (JSON-able; checkpoints)."""
+    return {"norm_stats": {k: s.to_json() for k, s in stats.items()}}
+
+
+def stats_from_json(raw: dict, where: str = "norm stats") -> NormStats:
+    """Inverse of `stats_to_json`; errors name `where` and the missing piece."""
+    raw = raw.get("norm_stats") if isinstance(raw, dict) else None
+    if not isinstance(raw, dict) or not all(k in raw for k in KEYS):
+        raise ValueError(f"{where}: expected {{'norm_stats': {{'state': ..., 'actions': ...}}}} (openpi's format)")
+    out = {}
+    for k in KEYS:
+        try:
+            out[k] = Stats(**{f: np.asarray(raw[k][f], np.float32) for f in ("mean", "std", "q01", "q99")})
+        except KeyError as e:
+            raise ValueError(f"{where}: norm_stats[{k!r}] lacks field {e}") from e
+    return out
+
+
 def save_norm_stats(stats: NormStats, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"norm_stats": {k: s.to_json() for k, s in stats.items()}}, indent=2))
+    path.write_text(json.dumps(stats_to_json(stats), indent=2))
     return path
 
 
@@ -68,17 +87,8 @@ def load_norm_stats(path: Path) -> NormStats:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"normalization statistics {path} are missing; compute them with "
-                                f"cloak_jax.data.write_norm_stats(root) (or experiments/make_dataset.py)")
-    raw = json.loads(path.read_text()).get("norm_stats")
-    if not isinstance(raw, dict) or not all(k in raw for k in KEYS):
-        raise ValueError(f"{path}: expected {{'norm_stats': {{'state': ..., 'actions': ...}}}} (openpi's format)")
-    out = {}
-    for k in KEYS:
-        try:
-            out[k] = Stats(**{f: np.asarray(raw[k][f], np.float32) for f in ("mean", "std", "q01", "q99")})
-        except KeyError as e:
-            raise ValueError(f"{path}: norm_stats[{k!r}] lacks field {e}") from e
-    return out
+                                f"cloak_jax.data.write_norm_stats(DataConfig(root=...)) (or experiments/make_dataset.py)")
+    return stats_from_json(json.loads(path.read_text()), str(path))
 
 
 def normalize(x: np.ndarray, s: Stats) -> np.ndarray:

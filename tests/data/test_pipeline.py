@@ -3,11 +3,22 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
 
-from cloak_jax.data import BATCH_KEYS, DataConfig, load_norm_stats, make_loader, normalize, unnormalize, write_norm_stats
+from cloak_jax.data import (
+    BATCH_KEYS,
+    DataConfig,
+    load_norm_stats,
+    make_loader,
+    normalize,
+    stats_from_json,
+    stats_to_json,
+    unnormalize,
+    write_norm_stats,
+)
 from cloak_jax.letterbox import letterbox
 from cloak_jax.model.tokenizer import ByteTokenizer
 
@@ -64,6 +75,12 @@ def test_norm_stats_are_train_quantiles(config):
     np.testing.assert_allclose(normalize(s.q99, s), 1.0, atol=1e-5)
     x = np.random.default_rng(0).normal(size=(5, 8)).astype(np.float32)
     np.testing.assert_allclose(unnormalize(normalize(x, s), s), x, atol=1e-5)
+    back = stats_from_json(json.loads(json.dumps(stats_to_json(loader.norm_stats))))  # checkpoint round trip
+    for k in ("state", "actions"):
+        np.testing.assert_array_equal(back[k].q01, loader.norm_stats[k].q01)
+        np.testing.assert_array_equal(back[k].q99, loader.norm_stats[k].q99)
+    with pytest.raises(ValueError, match="lacks field 'q99'"):
+        stats_from_json({"norm_stats": {"state": {"mean": [0], "std": [1], "q01": [0]}, "actions": {}}})
 
 
 def test_tokens_hold_prompt_and_discretized_state(config):
@@ -95,8 +112,8 @@ def test_resume_gives_the_same_next_batches(config):
 def test_seed_fixes_the_order(config):
     order = lambda cfg: np.concatenate([b["episode_index"] * 100 + b["frame_index"]  # noqa: E731
                                         for b in take(iter(make_loader(cfg)), 6)])
-    a, b = order(config), order(config)
-    np.testing.assert_array_equal(a, b)
+    a, b = order(config), order(dataclasses.replace(config, read_threads=1))
+    np.testing.assert_array_equal(a, b)  # same seed, same order, whatever the reader threads
     assert not np.array_equal(a, order(dataclasses.replace(config, seed=1)))
     n = make_loader(config).episodes.num_frames("train")
     assert len(set(a[: n - n % 4].tolist())) == min(len(a), n - n % 4)  # an epoch visits frames without repeats
@@ -153,8 +170,6 @@ def test_decoded_frames_match_labels(config):
 
 
 def test_state_is_json_and_refuses_another_loader(config):
-    import json
-
     it = iter(make_loader(config))
     next(it)
     state = json.loads(json.dumps(it.get_state()))  # survives a JSON round trip (orbax JsonSave)
