@@ -70,6 +70,18 @@ class DataConfig:
     read_threads: int = 8  # grain reader threads (video decoding)
     worker_count: int = 0  # grain worker processes (0: in-process)
 
+    def __post_init__(self):
+        for name in ("batch_size", "action_horizon", "image_size", "max_token_len", "read_threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DataConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.worker_count < 0:
+            raise ValueError(f"DataConfig.worker_count must be >= 0, got {self.worker_count}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"DataConfig.val_fraction must lie in [0, 1), got {self.val_fraction}")
+        if self.tokenizer != "byte" and not Path(self.tokenizer).is_file():
+            raise FileNotFoundError(f"DataConfig.tokenizer: {self.tokenizer} is neither 'byte' nor a file "
+                                    f"(give the path of a SentencePiece tokenizer.model)")
+
 
 def make_tokenizer(config: DataConfig) -> PromptTokenizer:
     text = ByteTokenizer() if config.tokenizer == "byte" else SentencePieceTokenizer(config.tokenizer)
@@ -134,7 +146,10 @@ class LetterboxImages(grain.transforms.Map):
         self.size = size
 
     def map(self, b: dict) -> dict:
-        cpu = jax.devices("cpu")[0]
+        try:
+            cpu = jax.devices("cpu")[0]
+        except RuntimeError:  # JAX_PLATFORMS without cpu: letterbox on the default device instead
+            cpu = jax.devices()[0]
         f = _letterbox_fn(self.size)
         out = dict(b)
         for k in ("wrist", "exterior"):

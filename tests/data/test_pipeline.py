@@ -147,6 +147,10 @@ def test_bad_inputs(config, tmp_path):
         make_loader(dataclasses.replace(config, norm_stats=str(tmp_path / "none.json")))
     with pytest.raises(ValueError, match="split must be"):
         make_loader(config, "test")
+    with pytest.raises(ValueError, match="DataConfig.batch_size must be >= 1"):
+        dataclasses.replace(config, batch_size=0)
+    with pytest.raises(FileNotFoundError, match="neither 'byte' nor a file"):
+        dataclasses.replace(config, tokenizer="gemma.model")
 
 
 def test_corrupt_video_fails_loudly_in_the_loader(config):
