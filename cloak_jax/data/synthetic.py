@@ -50,7 +50,7 @@ SHAPES = (("block", mujoco.mjtGeom.mjGEOM_BOX), ("can", mujoco.mjtGeom.mjGEOM_CY
           ("ball", mujoco.mjtGeom.mjGEOM_SPHERE))
 # phase lengths in frames at speed 1 (15 Hz): start, reach, descend, close, lift, carry, lower, open, retreat
 PHASES = (4, 14, 8, 6, 8, 16, 8, 5, 8)
-IK_ITERS = 100  # cloak_jax.ik iterations per waypoint (float32: ~0.1 mm)
+IK_ITERS = 100  # cloak_jax.ik iterations per waypoint (float32; tip error median 0.5 mm, max 1.4 mm over 160 random waypoints)
 
 
 @dataclasses.dataclass(frozen=True)
