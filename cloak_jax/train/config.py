@@ -50,6 +50,11 @@ class TrainConfig:
 
     # ---- data (cloak_jax.data; None = the built-in in-memory toy source, cloak_jax.train.source)
     dataset_dir: str | None = None  # LeRobot-layout root (real DROID or the synthetic dataset)
+    make_fixture: bool = False  # generate the small synthetic fixture at dataset_dir if it is missing
+    calibration_table: str | None = None  # per-episode T_ee_cam table (JSON lines); None: the dataset's
+    val_fraction: float = 0.05  # share of kept episodes held out for validation (deterministic by episode)
+    data_workers: int = 0  # grain worker processes (0: in-process; the data order depends on it)
+    data_read_threads: int = 8  # grain reader threads (video decoding)
     batch_size: int = 4  # global batch (split over every device of the mesh)
     num_val_batches: int = 2  # batches per validation (the same batches every time)
     toy_episodes: int = 8  # toy source only: episodes to generate
@@ -133,7 +138,7 @@ class TrainConfig:
         return hashlib.sha256(json.dumps(self.fingerprint(), sort_keys=True).encode()).hexdigest()[:16]
 
 
-_RUN_ONLY_FIELDS = ("num_train_steps", "log_interval", "val_interval", "save_interval", "keep_checkpoints",
+_RUN_ONLY_FIELDS = ("data_read_threads", "make_fixture", "num_train_steps", "log_interval", "val_interval", "save_interval", "keep_checkpoints",
                     "checkpoint_dir", "resume", "overwrite", "progress", "fsdp", "num_val_batches")
 
 

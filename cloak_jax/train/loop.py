@@ -61,9 +61,37 @@ def make_data(config: TrainConfig, model_config) -> Data:
         val = ArrayIterator({k: v[is_val] for k, v in frames.items()}, config.batch_size, shuffle=False)
         return Data(ArrayIterator(train, config.batch_size, seed=config.seed),
                     [next(val) for _ in range(config.num_val_batches)])
-    from cloak_jax.train import data_adapter
+    return _loader_data(config, model_config)
 
-    return data_adapter.make_data(config, model_config)
+
+def _loader_data(config: TrainConfig, model_config) -> Data:
+    """`cloak_jax.data`'s grain loader over `config.dataset_dir` (the fixture made on demand)."""
+    from cloak_jax import data as cdata
+    from cloak_jax.data import synthetic
+
+    root = Path(config.dataset_dir)
+    if config.make_fixture and not (root / "meta" / "info.json").is_file():
+        synthetic.fixture(root)
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"no dataset at {root} (meta/info.json missing): generate one with "
+                                "experiments/make_dataset.py, or set make_fixture = true for the small fixture")
+    dc = cdata.DataConfig(root=str(root), calibration_table=config.calibration_table, batch_size=config.batch_size,
+                          seed=config.seed, max_token_len=model_config.max_token_len, val_fraction=config.val_fraction,
+                          read_threads=config.data_read_threads, worker_count=config.data_workers)
+    episodes = cdata.open_episodes(dc)
+    if not cdata.normalization.default_path(root).is_file() and dc.norm_stats is None:
+        cdata.write_norm_stats(dc, episodes)
+    train = iter(cdata.make_loader(dc, "train", episodes=episodes))
+    val: list[dict] = []
+    if config.num_val_batches and episodes.num_frames("val") >= config.batch_size:
+        it = iter(cdata.make_loader(dc, "val", episodes=episodes))
+        for _ in range(config.num_val_batches):
+            try:
+                val.append(next(it))
+            except StopIteration:
+                break
+    stats = json.loads(cdata.pipeline.norm_stats_path(dc).read_text())
+    return Data(train, val, extra={"norm_stats": stats, "report": episodes.report.summary()})
 
 
 def _read_rows(path: Path, upto: int) -> list[dict]:

@@ -1,0 +1,66 @@
+"""Train the Cloak VLA (or one of its baselines) from a named config.
+
+    python experiments/train.py --config debug_cloak                 # CPU, synthetic fixture, minutes
+    python experiments/train.py --config debug_cloak --num-train-steps 20 --overwrite
+    python experiments/train.py --config debug_cloak --num-train-steps 400 --resume   # extend a run
+    python experiments/train.py --config sim_cloak                   # `small` on out/data/sim, one H100
+    python experiments/train.py --config droid_cloak --dataset-dir ... --init-weights ...  # the paper's recipe
+    python experiments/train.py --help --config debug_cloak          # every field (flag) and its default
+
+Named configs are experiments/configs/<name>.toml (debug_/sim_/droid_ x cloak/noaug/overlap/
+nomask); a name typo names the closest one. Every TrainConfig field is a flag overriding the
+file. Writes into --checkpoint-dir (default out/train/<name>): orbax checkpoints, metrics.jsonl
+(one row per logged step: step, loss, grad_norm, lr, mask_frac; val_loss and val_action_mse
+at validation steps), loss.png. Refuses a dir with checkpoints unless --resume (continue) or
+--overwrite (start over), and refuses one written by another config.
+
+Expected (debug_cloak, 200 steps on a 2-core CPU): the synthetic fixture is generated once
+(~10-60 s), compile ~1 min, then ~0.3-0.5 s/step; validation loss falls (docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import cloak_jax  # noqa: E402,F401  (CPU XLA flag before jax)
+import tyro  # noqa: E402
+
+from cloak_jax.train import TrainConfig, config_names, get_config, train  # noqa: E402
+
+
+def split_config_arg(argv: list[str]) -> tuple[str, list[str]]:
+    """(config name, the remaining args) from `--config NAME` / `--config=NAME` anywhere in argv."""
+    rest, name = [], None
+    it = iter(argv)
+    for a in it:
+        if a == "--config":
+            name = next(it, None)
+        elif a.startswith("--config="):
+            name = a.split("=", 1)[1]
+        else:
+            rest.append(a)
+    if not name:
+        raise SystemExit(f"usage: train.py --config NAME [--field value ...]; configs: {config_names()}")
+    return name, rest
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    name, rest = split_config_arg(sys.argv[1:] if argv is None else argv)
+    try:
+        base = get_config(name)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    config = tyro.cli(TrainConfig, default=base, args=rest, description=f"config {name!r} (experiments/configs)")
+    rows = train(config)
+    last = rows[-1] if rows else {}
+    vals = [(r["step"], r["val_loss"]) for r in rows if "val_loss" in r]
+    print(f"done: {config.name} step {last.get('step')} loss {last.get('loss', float('nan')):.4f}; "
+          f"val_loss by step {[(s, round(v, 4)) for s, v in vals]}; outputs in {config.checkpoint_dir}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
