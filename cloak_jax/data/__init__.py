@@ -35,7 +35,7 @@ from cloak_jax.data.pipeline import BATCH_KEYS, DataConfig, Loader, make_loader,
 
 __all__ = [
     "ACTION_HORIZON", "BATCH_KEYS", "CalibrationRow", "DataConfig", "Episodes", "Layout", "LeRobotWriter", "Loader",
-    "Report", "Stats", "VideoReader", "batch_sheet", "compute_norm_stats", "load_norm_stats", "make_loader", "normalize",
-    "open_episodes", "read_calibration_table", "read_meta", "save_norm_stats", "split_episodes", "stats_from_json", "stats_to_json", "unnormalize",
-    "write_norm_stats",
+    "Report", "Stats", "VideoReader", "batch_sheet", "compute_norm_stats", "load_norm_stats", "make_loader",
+    "normalize", "open_episodes", "read_calibration_table", "read_meta", "save_norm_stats", "split_episodes",
+    "stats_from_json", "stats_to_json", "unnormalize", "write_norm_stats",
 ]

@@ -218,9 +218,10 @@ class Episodes:
             return "nonfinite"
         prompts = [str(t.column(c)[0].as_py()) for c in lay.instructions if c in t.column_names]
         prompts = [p for p in prompts if p.strip()]
-        if not prompts:  # LeRobot's task list
-            prompts = [self.meta.tasks.get(int(t.column("task_index")[0].as_py()), "")] if "task_index" in t.column_names \
-                else list(row.get("tasks", []))
+        if not prompts and "task_index" in t.column_names:  # LeRobot's task list
+            prompts = [self.meta.tasks.get(int(t.column("task_index")[0].as_py()), "")]
+        if not any(p.strip() for p in prompts):
+            prompts = list(row.get("tasks", [])) or [""]
         return {"length": n, "state": state, "action": action, "T_ee_cam": T_ee_cam.astype(np.float32),
                 "prompts": tuple(prompts)}
 

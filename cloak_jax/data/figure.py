@@ -20,7 +20,8 @@ def batch_sheet(batch: dict, path: Path, tokenizer: TextTokenizer | None = None,
         n = int(batch["token_mask"][i].sum())
         text = tok.decode(batch["tokens"][i, 1:n]).split(",")[0].replace("Task: ", "")
         cap = np.full((22, img.shape[1], 3), 255, np.uint8)
-        label = f"ep {int(batch['episode_index'][i])} t {int(batch['frame_index'][i])} g {batch['qpos_src'][i, 7]:.2f}: {text}"
+        e, t, g = int(batch["episode_index"][i]), int(batch["frame_index"][i]), float(batch["qpos_src"][i, 7])
+        label = f"ep {e} t {t} g {g:.2f}: {text}"
         cv2.putText(cap, label[:70], (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
         rows.append(np.concatenate([cap, img], axis=0))
     sheet = np.concatenate(rows, axis=0)

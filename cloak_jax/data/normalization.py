@@ -87,7 +87,8 @@ def load_norm_stats(path: Path) -> NormStats:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"normalization statistics {path} are missing; compute them with "
-                                f"cloak_jax.data.write_norm_stats(DataConfig(root=...)) (or experiments/make_dataset.py)")
+                                f"cloak_jax.data.write_norm_stats(DataConfig(root=...)) "
+                                f"(experiments/make_dataset.py writes them)")
     return stats_from_json(json.loads(path.read_text()), str(path))
 
 

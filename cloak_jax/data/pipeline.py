@@ -244,7 +244,7 @@ def make_loader(config: DataConfig, split: str = "train", *, shuffle: bool | Non
     ops = [ToModelInputs(stats, make_tokenizer(config)),
            grain.transforms.Batch(batch_size=per_process, drop_remainder=drop_remainder),
            LetterboxImages(config.image_size)]
+    read = grain.ReadOptions(num_threads=config.read_threads, prefetch_buffer_size=2 * per_process)
     dl = grain.DataLoader(data_source=FrameSource(episodes, split, config.seed), sampler=sampler, operations=ops,
-                          worker_count=config.worker_count,
-                          read_options=grain.ReadOptions(num_threads=config.read_threads, prefetch_buffer_size=2 * per_process))
+                          worker_count=config.worker_count, read_options=read)
     return Loader(dl, episodes, stats, per_process)

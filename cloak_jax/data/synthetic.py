@@ -44,13 +44,15 @@ FPS = 15.0  # DROID's control rate, Hz
 HEIGHT, WIDTH = 180, 320  # DROID's image size
 TABLE_Z = 0.04  # table top height, m
 MAX_WIDTH = 0.085  # Robotiq 2F-85 stroke, m (g = 1 - width / max width, DROID's convention)
-COLORS = {"red": (0.85, 0.1, 0.1), "green": (0.1, 0.7, 0.2), "blue": (0.1, 0.25, 0.85), "yellow": (0.95, 0.85, 0.1),
-          "orange": (0.95, 0.5, 0.1), "purple": (0.55, 0.2, 0.7), "white": (0.95, 0.95, 0.95), "black": (0.08, 0.08, 0.08)}
+COLORS = {"red": (0.85, 0.1, 0.1), "green": (0.1, 0.7, 0.2), "blue": (0.1, 0.25, 0.85),
+          "yellow": (0.95, 0.85, 0.1), "orange": (0.95, 0.5, 0.1), "purple": (0.55, 0.2, 0.7),
+          "white": (0.95, 0.95, 0.95), "black": (0.08, 0.08, 0.08)}
 SHAPES = (("block", mujoco.mjtGeom.mjGEOM_BOX), ("can", mujoco.mjtGeom.mjGEOM_CYLINDER),
           ("ball", mujoco.mjtGeom.mjGEOM_SPHERE))
 # phase lengths in frames at speed 1 (15 Hz): start, reach, descend, close, lift, carry, lower, open, retreat
 PHASES = (4, 14, 8, 6, 8, 16, 8, 5, 8)
-IK_ITERS = 100  # cloak_jax.ik iterations per waypoint (float32; tip error median 0.5 mm, max 1.4 mm over 160 random waypoints)
+# cloak_jax.ik iterations per waypoint (float32; tip error median 0.5 mm, max 1.4 mm, 160 random waypoints)
+IK_ITERS = 100
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,8 +81,8 @@ def scene_model(emb: Embodiment, rng: np.random.Generator, n_objects: int) -> tu
     pick = rng.permutation(len(cells))[: n_objects + 1]
     plate = np.array([*cells[pick[0]], TABLE_Z + 0.005]) + np.r_[rng.uniform(-0.02, 0.02, 2), 0]
     plate_color = rng.choice(list(COLORS))
-    spec.worldbody.add_geom(name="plate", type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=plate.tolist(), size=[0.07, 0.005, 0],
-                            rgba=[*COLORS[plate_color], 1.0], contype=0, conaffinity=0)
+    spec.worldbody.add_geom(name="plate", type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=plate.tolist(),
+                            size=[0.07, 0.005, 0], rgba=[*COLORS[plate_color], 1.0], contype=0, conaffinity=0)
     colors = rng.permutation(list(COLORS))
     objects = []
     for i, c in enumerate(pick[1:]):
@@ -137,8 +139,8 @@ def solve_waypoints(emb: Embodiment, arm_home: np.ndarray, mids: np.ndarray, gs:
         pos.append(mid - R @ (T_f[:3, :3].T @ (m0 - T_f[:3, 3])))
         q0.append(np.asarray(emb.qpos(arm_home, float(g))))
     q0 = np.asarray(q0, np.float32)
-    t = ik.Targets(pos=np.asarray(pos, np.float32)[:, None], rot=np.broadcast_to(R.astype(np.float32), (len(q0), 1, 3, 3)),
-                   q_posture=q0)
+    rot = np.broadcast_to(R.astype(np.float32), (len(q0), 1, 3, 3))
+    t = ik.Targets(pos=np.asarray(pos, np.float32)[:, None], rot=rot, q_posture=q0)
     q = np.asarray(solve(emb.mjx_model, kn, p, t, q0), np.float64)
     return q[:, emb.arm_qadr]
 
