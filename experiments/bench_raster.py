@@ -75,7 +75,7 @@ def bench_ours(r: raster.MaskRenderer, q, T, K, size: int, repeats: int, min_s: 
     args = (r.geometry, r.mjx_model, jnp.asarray(q, jnp.float32), jnp.asarray(T, jnp.float32),
             jnp.asarray(K, jnp.float32), jnp.float32(r.znear))
     kw = dict(body_id=r.body_id, height=size, width=size, dilate_px=0, mode=r.mode,
-              budget=r.budget_for(size), cull_back=r.cull_back, cam_batched=True,
+              budget=r.budget_for(size), cut_slots=r.cut_slots, cull_back=r.cull_back, cam_batched=True,
               K_batched=False)
     args = jax.device_put(args)
     t0 = time.perf_counter()

@@ -13,7 +13,18 @@ tessellates them its own way, so these agree with its render only to ~0.5 % of t
 
 Layout (`Mesh`): vertices stay in their geom's frame, so the kernel needs one pose per geom.
 Duplicate vertex positions within a geom are merged (so shared edges cancel), and faces that
-become degenerate are dropped. Axis legend: v vertices, t triangles, e edges, m faces per edge.
+become degenerate are dropped.
+
+Planar patches (exact, not a simplification): CAD meshes tile flat regions with many triangles.
+Faces joined by an edge whose normals agree to within `PATCH_COS` of the patch's first face form
+a patch; the kernel decides front/back once per patch (from that face) so an edge inside a patch
+can never be a silhouette and is dropped from the silhouette candidates (`sil_*`). For a truly
+planar patch this is the per-face answer; for faces within ~1e-3 rad of their patch's plane it can
+differ only when the camera lies between the two planes, i.e. sees the face edge-on (a sliver far
+below a pixel). Franka + Robotiq: 23,697 edges -> 12,955 candidates, 15,798 faces -> 5,043 patches.
+
+Axis legend: v vertices, t triangles, e edges, m faces per edge, p patches, s silhouette
+candidate edges.
 """
 
 from __future__ import annotations
@@ -36,6 +47,10 @@ class Mesh:
     inc_face: [e, m] int32 faces incident to each edge (0 pads).
     inc_sign: [e, m] int32 +1 if that face runs the edge low -> high, -1 if high -> low, 0 pads.
     face_edges: [t, 3] int32 edge id of face edge k (vertex k -> vertex k + 1).
+    face_patch: [t] int32 planar patch of each face; patch_face: [p] int32 the face that decides
+      the patch's orientation.
+    sil_edges: [s] int32 ids of the edges that can be silhouettes (not inside a patch).
+    sil_inc_patch, sil_inc_sign: [s, m] int32 their incident faces' patches and signs (0 pads).
     """
 
     geom_ids: np.ndarray
@@ -46,6 +61,11 @@ class Mesh:
     inc_face: np.ndarray
     inc_sign: np.ndarray
     face_edges: np.ndarray
+    face_patch: np.ndarray
+    patch_face: np.ndarray
+    sil_edges: np.ndarray
+    sil_inc_patch: np.ndarray
+    sil_inc_sign: np.ndarray
 
     @property
     def num_triangles(self) -> int:
@@ -140,6 +160,54 @@ def edge_topology(faces: np.ndarray):
     return edge_verts, inc_face, inc_sign, edge_of.reshape(t, 3).astype(np.int32)
 
 
+PATCH_COS = 1.0 - 5e-7  # normals within ~1e-3 rad of the patch's first face join its patch
+
+
+def planar_patches(verts: np.ndarray, faces: np.ndarray, inc_face: np.ndarray,
+                   inc_sign: np.ndarray, cos_tol: float = PATCH_COS):
+    """(face_patch [t], patch_face [p]): faces merged across consistently wound, coplanar edges.
+
+    Union-find over edges with exactly two incident faces of opposite direction; two sets merge
+    only if their root faces' normals agree to within `cos_tol` (so curvature cannot creep along
+    a chain of nearly flat edges). A patch's root face decides its orientation.
+    """
+    v = verts.astype(np.float64)
+    n = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    two = (inc_sign != 0).sum(1) == 2
+    pair = two & (inc_sign[:, 0] * inc_sign[:, 1] < 0)
+    fa, fb = inc_face[pair, 0], inc_face[pair, 1]
+    cand = np.einsum("ij,ij->i", n[fa], n[fb]) > cos_tol
+    parent = np.arange(len(faces))
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b in zip(fa[cand].tolist(), fb[cand].tolist()):
+        ra, rb = root(a), root(b)
+        if ra != rb and float(n[ra] @ n[rb]) > cos_tol:
+            parent[max(ra, rb)] = min(ra, rb)
+    roots = np.array([root(i) for i in range(len(faces))])
+    patch_face, face_patch = np.unique(roots, return_inverse=True)
+    return face_patch.astype(np.int32), patch_face.astype(np.int32)
+
+
+def silhouette_candidates(face_patch, inc_face, inc_sign):
+    """(sil_edges [s], sil_inc_patch [s, m], sil_inc_sign [s, m]): edges not inside a patch.
+
+    An edge whose incident faces all lie in one patch with signs summing to 0 has net weight 0
+    for every camera (the patch is front or back as a whole); every other edge is a candidate.
+    """
+    p = face_patch[inc_face]
+    same = np.all((p == p[:, :1]) | (inc_sign == 0), axis=1)
+    inside = same & (inc_sign.sum(1) == 0)
+    sil = np.nonzero(~inside)[0].astype(np.int32)
+    return sil, np.where(inc_sign[sil] != 0, p[sil], 0).astype(np.int32), inc_sign[sil]
+
+
 def prepare(m: mujoco.MjModel, geom_ids) -> Mesh:
     """One indexed mesh of all `geom_ids` (host, numpy)."""
     geom_ids = np.asarray(geom_ids, dtype=np.int64).reshape(-1)
@@ -159,7 +227,11 @@ def prepare(m: mujoco.MjModel, geom_ids) -> Mesh:
         faces.append(f + offset)
         offset += len(v)
     faces = np.concatenate(faces).astype(np.int32)
+    verts = np.concatenate(verts).astype(np.float32)
     edge_verts, inc_face, inc_sign, face_edges = edge_topology(faces)
-    return Mesh(geom_ids=geom_ids, verts=np.concatenate(verts).astype(np.float32),
-                vert_geom=np.concatenate(vert_geom), faces=faces, edge_verts=edge_verts,
-                inc_face=inc_face, inc_sign=inc_sign, face_edges=face_edges)
+    face_patch, patch_face = planar_patches(verts, faces, inc_face, inc_sign)
+    sil_edges, sil_inc_patch, sil_inc_sign = silhouette_candidates(face_patch, inc_face, inc_sign)
+    return Mesh(geom_ids=geom_ids, verts=verts, vert_geom=np.concatenate(vert_geom), faces=faces,
+                edge_verts=edge_verts, inc_face=inc_face, inc_sign=inc_sign,
+                face_edges=face_edges, face_patch=face_patch, patch_face=patch_face,
+                sil_edges=sil_edges, sil_inc_patch=sil_inc_patch, sil_inc_sign=sil_inc_sign)

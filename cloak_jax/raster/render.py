@@ -37,18 +37,14 @@ class _Geometry:
 
     verts: jax.Array  # [v, 3] geom-frame vertices, m
     vert_geom: jax.Array  # [v] index into geom_ids
-    faces: jax.Array  # [t, 3]
-    edge_verts: jax.Array  # [e, 2]
-    inc_face: jax.Array  # [e, m]
-    inc_sign: jax.Array  # [e, m]
-    face_edges: jax.Array  # [t, 3]
+    topo: winding.Topology  # faces, patches, edges
     geom_ids: jax.Array  # [g] MuJoCo geom ids
     static_poses: tuple | None  # (R_wb, p_wb, R_wg, p_wg) for models without dofs, else None
 
 
-_FIELDS = ["verts", "vert_geom", "faces", "edge_verts", "inc_face", "inc_sign", "face_edges",
-           "geom_ids", "static_poses"]
-jax.tree_util.register_dataclass(_Geometry, data_fields=_FIELDS, meta_fields=[])
+jax.tree_util.register_dataclass(
+    _Geometry, data_fields=["verts", "vert_geom", "topo", "geom_ids", "static_poses"],
+    meta_fields=[])
 
 
 def _geom_poses_cam(geo: _Geometry, mjx_model, qpos, T_ee_cam, *, body_id: int):
@@ -84,10 +80,10 @@ def _verts_cam(geo: _Geometry, R_cg, p_cg):
 
 
 @functools.partial(jax.jit, static_argnames=(
-    "body_id", "height", "width", "dilate_px", "mode", "budget", "cull_back", "cam_batched",
-    "K_batched"))
+    "body_id", "height", "width", "dilate_px", "mode", "budget", "cut_slots", "cull_back",
+    "cam_batched", "K_batched"))
 def _render_batch(geo, mjx_model, qpos, T_ee_cam, K, znear, *, body_id, height, width,
-                  dilate_px, mode, budget, cull_back, cam_batched, K_batched):
+                  dilate_px, mode, budget, cut_slots, cull_back, cam_batched, K_batched):
     """Jitted core: qpos [n, nq], T_ee_cam [n|-, 4, 4], K [n|-, 3, 3] -> bool [n, h, w], [n].
 
     The one place that batches: FK and geom poses are vmapped per image; the rasterizers then
@@ -101,12 +97,11 @@ def _render_batch(geo, mjx_model, qpos, T_ee_cam, K, znear, *, body_id, height, 
     K_n = K if K_batched else jnp.broadcast_to(K, (n, 3, 3))
     if mode == "exact":
         masks, overflow = winding.winding_masks(
-            v_cam, geo.faces, geo.edge_verts, geo.inc_face, geo.inc_sign, geo.face_edges,
-            K_n.transpose(1, 2, 0), height, width, znear, budget)
+            v_cam, geo.topo, K_n.transpose(1, 2, 0), height, width, znear, budget, cut_slots)
     else:  # "spans": every triangle on every row; no budget, slow
 
         def spans_one(v, K1):  # v [v, 3], K1 [3, 3]
-            tris = v[geo.faces][:, None]  # [t, 1 triangle per piece, 3, 3]
+            tris = v[geo.topo.faces][:, None]  # [t, 1 triangle per piece, 3, 3]
             valid = jnp.ones(tris.shape[:2], bool)
             lo, hi = kernel.piece_row_spans(tris, valid, K1, height, width, znear, cull_back)
             return kernel.paint_scatter(lo, hi, width)
@@ -197,6 +192,9 @@ class MaskRenderer:
                            else znear)
         self.cull_back = bool(cull_back)
         msh = self.mesh
+        # Faces cut by the near plane handled per image on the compact path (winding.py);
+        # Franka + Robotiq: ~155 at the nominal camera, 1,024 slots.
+        self.cut_slots = int(np.ceil(msh.num_triangles / 16 / 256)) * 256
         static_poses = None
         if mj_model.nv == 0:  # MJX cannot scan a model without dofs; nothing moves anyway
             d = mujoco.MjData(mj_model)
@@ -209,10 +207,8 @@ class MaskRenderer:
             self.mjx_model = mjx.put_model(mj_model) if mjx_model is None else mjx_model
         self.geometry = _Geometry(
             verts=jnp.asarray(msh.verts), vert_geom=jnp.asarray(msh.vert_geom),
-            faces=jnp.asarray(msh.faces), edge_verts=jnp.asarray(msh.edge_verts),
-            inc_face=jnp.asarray(msh.inc_face), inc_sign=jnp.asarray(msh.inc_sign),
-            face_edges=jnp.asarray(msh.face_edges),
-            geom_ids=jnp.asarray(msh.geom_ids, dtype=jnp.int32), static_poses=static_poses)
+            topo=winding.topology(msh), geom_ids=jnp.asarray(msh.geom_ids, dtype=jnp.int32),
+            static_poses=static_poses)
 
     def budget_for(self, height: int) -> int:
         """Crossing slots per image: `budget` if given, else budget_per_row * height (x256)."""
@@ -275,7 +271,8 @@ class MaskRenderer:
             (T_ee_cam.reshape(n, 4, 4) if cam_b else T_ee_cam).astype(jnp.float32),
             (K.reshape(n, 3, 3) if K_b else K).astype(jnp.float32),
             jnp.float32(self.znear), body_id=self.body_id, height=height, width=width,
-            dilate_px=dilate_px, mode=self.mode, budget=budget, cull_back=self.cull_back,
+            dilate_px=dilate_px, mode=self.mode, budget=budget, cut_slots=self.cut_slots,
+            cull_back=self.cull_back,
             cam_batched=cam_b, K_batched=K_b)
         masks = masks.reshape(batch + (height, width))
         return (masks, overflow.reshape(batch)) if return_overflow else masks

@@ -11,10 +11,12 @@ front faces cancels; only *silhouette* edges (front on one side, back or nothing
 and the segments where the near plane cuts a front face remain. Those are few (the outline of
 the mask plus inner silhouettes), so the work per image row is tiny:
 
-1. per vertex: camera-frame position; per face: front = det(p0, p1, p2) < 0 (OpenCV frame);
-2. per edge: net weight w = sum over incident faces of front * (+1 if the face runs the edge
-   low->high vertex index, else -1); w = 0 for every interior edge. The edge is clipped to
-   z >= znear in 3-D (never projected from behind the camera) and then projected;
+1. per vertex: camera-frame position; per planar patch (`mesh.py`; a patch is front or back as a
+   whole): front = det(p0, p1, p2) < 0 of its deciding face (OpenCV frame);
+2. per silhouette-candidate edge (edges inside a patch always cancel): net weight w = sum over
+   incident faces of front * (+1 if the face runs the edge low->high vertex index, else -1);
+   w = 0 for every interior edge. The edge is clipped to z >= znear in 3-D (never projected
+   from behind the camera) and then projected;
 3. per front face cut by the near plane: the segment joining its two clip points, weight 1;
 4. each segment crossing row v (half-open in y: min(y0, y1) <= v < max(y0, y1)) adds
    w * sign(y1 - y0) at column ceil(x) of a difference array; a running sum along the row is
@@ -25,6 +27,12 @@ Fixed shapes: the (segment, row) crossings are enumerated into a buffer of `budg
 crossings did not fit are filled entirely (conservative: never a hole, never a wrapped streak)
 and the count of dropped crossings is returned so callers can raise the budget.
 
+Three paths, chosen per batch by `lax.cond` (same pixels either way): if every vertex of every
+image lies in front of the near plane, nothing is clipped or cut, so vertices are projected once
+and steps 2-3 reduce to gathers. Otherwise (the Robotiq's base reaches behind its camera) only
+the faces that straddle the near plane can be cut: they are compacted into `cut_slots` per image,
+or, if some image has more, every face is processed.
+
 Layout, flagged because it breaks the "write it unbatched, vmap it" habit: the kernel takes the
 batch as the *last* (minor) axis, [v, 3, b]. Every stage gathers rows (a vertex, a face) from
 per-image arrays; with the batch minor each gather moves a contiguous b-vector, which XLA:CPU
@@ -32,63 +40,78 @@ runs ~50x faster than the per-element gathers `vmap` produces (face determinants
 Robotiq: 0.0073 vs 0.39 ms per image, measured). Only the per-image difference-array scatter
 is vmapped, batch-major, where that is faster.
 
-Axis legend: v vertices, t triangles, e edges, m incident faces per edge (padded), s segments
-(e edges + t cut segments), k crossing slots (budget), h rows, w columns, b images (minor).
+Axis legend: v vertices, t triangles, p planar patches, e edges, s silhouette-candidate edges,
+m incident faces per edge (padded), n segments (s edges [+ t cut segments]), k crossing slots
+(budget), h rows, w columns, b images (minor).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 
+class Topology(NamedTuple):
+    """Device arrays of `mesh.Mesh` the kernel reads (a pytree; legend above)."""
+
+    patch_faces: Int[Array, "p 3"]  # vertex triple of each patch's deciding face
+    face_patch: Int[Array, " t"]
+    faces: Int[Array, "t 3"]
+    edge_verts: Int[Array, "e 2"]  # every edge (clip points of the near-plane path)
+    face_edges: Int[Array, "t 3"]
+    sil_edges: Int[Array, " s"]  # candidate edge ids into edge_verts
+    sil_verts: Int[Array, "s 2"]  # = edge_verts[sil_edges]
+    sil_inc_patch: Int[Array, "s m"]
+    sil_inc_sign: Int[Array, "s m"]
+
+
+def topology(msh) -> Topology:
+    """`Topology` of a `mesh.Mesh` (host numpy -> device)."""
+    return Topology(
+        patch_faces=jnp.asarray(msh.faces[msh.patch_face]), face_patch=jnp.asarray(msh.face_patch),
+        faces=jnp.asarray(msh.faces), edge_verts=jnp.asarray(msh.edge_verts),
+        face_edges=jnp.asarray(msh.face_edges), sil_edges=jnp.asarray(msh.sil_edges),
+        sil_verts=jnp.asarray(msh.edge_verts[msh.sil_edges]),
+        sil_inc_patch=jnp.asarray(msh.sil_inc_patch), sil_inc_sign=jnp.asarray(msh.sil_inc_sign))
+
+
 def winding_masks(
     verts_cam: Float[Array, "v 3 b"],
-    faces: Int[Array, "t 3"],
-    edge_verts: Int[Array, "e 2"],
-    inc_face: Int[Array, "e m"],
-    inc_sign: Int[Array, "e m"],
-    face_edges: Int[Array, "t 3"],
+    topo: Topology,
     K: Float[Array, "3 3 b"],
     height: int,
     width: int,
     znear: float | Float[Array, ""],
     budget: int,
+    cut_slots: int | None = None,
 ) -> tuple[Bool[Array, "b h w"], Int[Array, " b"]]:
     """Masks [b, h, w] of the front-facing triangles, and per image the crossings that overflowed.
 
     verts_cam: vertex positions in each camera's frame (OpenCV optical), m; batch minor.
-    faces: counter-clockwise (seen from outside) vertex triples, MuJoCo's winding.
-    edge_verts: unique undirected edges (low, high vertex index).
-    inc_face, inc_sign: faces incident to each edge and +1 / -1 if that face runs the edge low ->
-      high / high -> low; sign 0 pads. face_edges: edge id of face edge k (vertex k -> k + 1).
-    K: intrinsics per image (batch minor). budget: crossing slots per image (static).
+    topo: the mesh's faces (counter-clockwise seen from outside, MuJoCo's winding), patches and
+      edges (`Topology`). K: intrinsics per image (batch minor). budget: crossing slots per
+      image (static). cut_slots: faces cut by the near plane handled per image before falling
+      back to processing all faces (static; None: always all faces).
     """
     X, Y, Z = verts_cam[:, 0], verts_cam[:, 1], verts_cam[:, 2]  # [v, b]
-    dtype = X.dtype
     fx, skew, cx = K[0, 0], K[0, 1], K[0, 2]  # [b]
     fy, cy = K[1, 1], K[1, 2]
 
-    # 1. Faces: front-facing iff det(p0, p1, p2) < 0 in the right-handed OpenCV camera frame.
-    f0, f1, f2 = faces[:, 0], faces[:, 1], faces[:, 2]
+    # 1. Patches: front-facing iff det(p0, p1, p2) < 0 in the right-handed OpenCV camera frame.
+    f0, f1, f2 = (topo.patch_faces[:, k] for k in range(3))
     ax, ay, az = X[f0], Y[f0], Z[f0]
     bx, by, bz = X[f1], Y[f1], Z[f1]
     qx, qy, qz = X[f2], Y[f2], Z[f2]
     det = ax * (by * qz - bz * qy) + ay * (bz * qx - bx * qz) + az * (bx * qy - by * qx)
-    front = det < 0  # [t, b]
+    front = det < 0  # [p, b]
 
-    # 2. Edges: net weight (0 for edges between two front faces), clip to z >= znear, project.
-    w_edge = jnp.zeros(front.shape[:0] + (edge_verts.shape[0], front.shape[1]), jnp.int32)
-    for j in range(inc_face.shape[1]):
-        w_edge = w_edge + front[inc_face[:, j]] * inc_sign[:, j, None]
-    e0, e1 = edge_verts[:, 0], edge_verts[:, 1]
-    xa, ya, za = X[e0], Y[e0], Z[e0]
-    xb, yb, zb = X[e1], Y[e1], Z[e1]
-    a_in, b_in = za >= znear, zb >= znear
-    crosses = a_in != b_in
-    t = jnp.where(crosses, (znear - za) / jnp.where(crosses, zb - za, 1.0), 0.0)
-    clip_x, clip_y = xa + t * (xb - xa), ya + t * (yb - ya)  # on the near plane if it crosses
+    # 2. Candidate edges: net weight (0 where both sides are front, or both back).
+    w_edge = jnp.zeros(topo.sil_inc_sign.shape[:1] + front.shape[1:], jnp.int32)  # [s, b]
+    for j in range(topo.sil_inc_patch.shape[1]):
+        w_edge = w_edge + front[topo.sil_inc_patch[:, j]] * topo.sil_inc_sign[:, j, None]
 
     def project(x, y, z, ok):  # pixel coordinates of points with z >= znear (0 where not ok)
         inv_z = 1.0 / jnp.where(ok, z, 1.0)
@@ -96,69 +119,129 @@ def winding_masks(
         return (jnp.where(ok, fx * xn + skew * yn + cx, 0.0),
                 jnp.where(ok, fy * yn + cy, 0.0))
 
-    cu, cv = project(clip_x, clip_y, jnp.full_like(za, znear), crosses)
-    au, av = project(xa, ya, za, a_in)
-    bu, bv = project(xb, yb, zb, b_in)
-    au, av = jnp.where(a_in, au, cu), jnp.where(a_in, av, cv)
-    bu, bv = jnp.where(b_in, bu, cu), jnp.where(b_in, bv, cv)
-    edge_on = (a_in | b_in) & (w_edge != 0)
+    v_in = Z >= znear  # [v, b]
+    pu, pv = project(X, Y, Z, v_in)  # each vertex projected once
+    e0, e1 = topo.sil_verts[:, 0], topo.sil_verts[:, 1]
+    paint = lambda *seg: _paint_segments(*seg, height=height, width=width, budget=budget)
 
-    # 3. Near-plane cut of each front face: from the clip point of the edge that leaves the
-    # visible side to the clip point of the edge that enters it (the face's own direction).
-    v_in = Z >= znear
-    fin = [v_in[f0], v_in[f1], v_in[f2]]
-    leave = [fin[k] & ~fin[(k + 1) % 3] for k in range(3)]
-    enter = [~fin[k] & fin[(k + 1) % 3] for k in range(3)]
-    cut_on = front & (leave[0] | leave[1] | leave[2]) & (enter[0] | enter[1] | enter[2])
+    def unclipped(_):
+        # Every vertex is in front of the near plane: no clip points, no cut segments.
+        return paint(pu[e0], pv[e0], pu[e1], pv[e1], w_edge, w_edge != 0)
 
-    def pick(flags, vals):  # the value of the (single) flagged edge of each face
-        return jnp.where(flags[0], vals[0], jnp.where(flags[1], vals[1], vals[2]))
+    def clipped(face_idx, face_ok):
+        # Near-plane path over candidate faces face_idx [c, b] (per image; face_ok masks
+        # padding). Clip points of the silhouette candidates and of the candidate faces' edges
+        # come from one array op, so the cut segment of a face and the silhouette edge it meets
+        # share an endpoint bit-exactly (else a row could slip through the joint).
+        c = face_idx.shape[0]
+        fe = topo.face_edges[face_idx]  # [c, b, 3]
+        cut_ev = topo.edge_verts[jnp.concatenate([fe[..., 0], fe[..., 1], fe[..., 2]])]
+        take = lambda x, i: jnp.take_along_axis(x, i, axis=0)
+        # Silhouette candidates: row gathers (static ids); cut faces' edges: per-image ids.
+        xa, ya, za, xb, yb, zb = (
+            jnp.concatenate([x[ends], take(x, cut_ev[..., k])])
+            for k, ends in ((0, e0), (1, e1)) for x in (X, Y, Z))  # [s + 3c, b]
+        a_in, b_in = za >= znear, zb >= znear
+        crosses = a_in != b_in
+        t = jnp.where(crosses, (znear - za) / jnp.where(crosses, zb - za, 1.0), 0.0)
+        cu, cv = project(xa + t * (xb - xa), ya + t * (yb - ya), jnp.full_like(za, znear),
+                         crosses)  # on the near plane where the edge crosses it
+        n_s = w_edge.shape[0]
+        cus, cvs, ai, bi = cu[:n_s], cv[:n_s], a_in[:n_s], b_in[:n_s]
+        au, av = jnp.where(ai, pu[e0], cus), jnp.where(ai, pv[e0], cvs)
+        bu, bv = jnp.where(bi, pu[e1], cus), jnp.where(bi, pv[e1], cvs)
+        edge_on = (ai | bi) & (w_edge != 0)
 
-    ecu = [cu[face_edges[:, k]] for k in range(3)]
-    ecv = [cv[face_edges[:, k]] for k in range(3)]
-    su, sv = pick(leave, ecu), pick(leave, ecv)
-    tu, tv = pick(enter, ecu), pick(enter, ecv)
+        # 3. Near-plane cut of each front face: from the clip point of the edge that leaves
+        # the visible side to the clip point of the edge that enters it (the face's direction).
+        fv = topo.faces[face_idx]  # [c, b, 3]
+        fin = [take(v_in, fv[..., k]) for k in range(3)]
+        leave = [fin[k] & ~fin[(k + 1) % 3] for k in range(3)]
+        enter = [~fin[k] & fin[(k + 1) % 3] for k in range(3)]
+        cut_on = (face_ok & take(front, topo.face_patch[face_idx]) & (leave[0] | leave[1] | leave[2])
+                  & (enter[0] | enter[1] | enter[2]))
 
-    # Segments [s, b]: start (u0, v0), end (u1, v1), weight, active.
-    u0 = jnp.concatenate([au, su])
-    v0 = jnp.concatenate([av, sv])
-    u1 = jnp.concatenate([bu, tu])
-    v1 = jnp.concatenate([bv, tv])
-    w = jnp.concatenate([w_edge, cut_on.astype(jnp.int32)])
-    on = jnp.concatenate([edge_on, cut_on])
+        def pick(flags, vals):  # the value of the (single) flagged edge of each face
+            return jnp.where(flags[0], vals[0], jnp.where(flags[1], vals[1], vals[2]))
 
-    # 4. Rows crossed, half-open in y; clamped to the image.
+        ecu = [cu[n_s + k * c:n_s + (k + 1) * c] for k in range(3)]
+        ecv = [cv[n_s + k * c:n_s + (k + 1) * c] for k in range(3)]
+        cat = lambda x, y: jnp.concatenate([x, y])
+        return paint(cat(au, pick(leave, ecu)), cat(av, pick(leave, ecv)),
+                     cat(bu, pick(enter, ecu)), cat(bv, pick(enter, ecv)),
+                     cat(w_edge, cut_on.astype(jnp.int32)), cat(edge_on, cut_on))
+
+    if cut_slots is None or cut_slots >= topo.faces.shape[0]:
+        cut_slots = 0  # no compaction: the full path only
+
+    def all_faces(_):
+        n_t = topo.faces.shape[0]
+        idx = jnp.broadcast_to(jnp.arange(n_t, dtype=jnp.int32)[:, None], (n_t, X.shape[1]))
+        return clipped(idx, jnp.ones(idx.shape, bool))
+
+    def near_plane(_):
+        if not cut_slots:
+            return all_faces(None)
+        # Faces the near plane cuts (some vertex in front, some behind): usually a few
+        # hundred; compacted into cut_slots per image, or all faces if any image has more.
+        fin = [v_in[topo.faces[:, k]] for k in range(3)]
+        straddle = (fin[0] | fin[1] | fin[2]) & ~(fin[0] & fin[1] & fin[2])  # [t, b]
+        n_cut = jnp.sum(straddle, axis=0)
+
+        def compact(_):
+            idx = jax.vmap(lambda m: jnp.nonzero(m, size=cut_slots, fill_value=0)[0])(
+                straddle.T).T.astype(jnp.int32)  # [c, b]
+            return clipped(idx, jnp.arange(cut_slots)[:, None] < n_cut[None])
+
+        return jax.lax.cond(jnp.max(n_cut) <= cut_slots, compact, all_faces, None)
+
+    return jax.lax.cond(jnp.all(v_in), unclipped, near_plane, None)
+
+
+def _paint_segments(u0, v0, u1, v1, w, on, *, height: int, width: int, budget: int):
+    """Masks [b, h, w] and overflow [b] from weighted segments [n, b] (pixel coordinates).
+
+    4. Each active segment crossing row r (half-open in y: min(v0, v1) <= r < max(v0, v1))
+    adds w * sign(v1 - v0) at column ceil(x) of a difference array; the running sum along the
+    row is the winding number; covered = winding != 0.
+    """
+    dtype = u0.dtype
     y_lo, y_hi = jnp.minimum(v0, v1), jnp.maximum(v0, v1)
     r_first = jnp.maximum(jnp.ceil(jnp.clip(y_lo, -1.0, height)).astype(jnp.int32), 0)
     r_last = jnp.minimum(jnp.ceil(jnp.clip(y_hi, -1.0, height)).astype(jnp.int32) - 1,
                          height - 1)
     count = jnp.where(on, jnp.maximum(r_last - r_first + 1, 0), 0)
-    end = jnp.cumsum(count, axis=0)  # [s, b]
+    end = jnp.cumsum(count, axis=0)  # [n, b]
     start = end - count
     total = end[-1]
 
-    # 5. Enumerate crossings: slot k belongs to the segment whose [start, end) holds k.
+    # 5. Enumerate crossings: slot k belongs to the segment whose [start, end) holds k. From
+    # here on batch-major: each image's binary search and gathers stay within its own
+    # contiguous (cache-resident) row; batch-minor they miss the cache at every step.
     slots = jnp.arange(budget, dtype=jnp.int32)
-    owner = jax.vmap(lambda e: jnp.searchsorted(e, slots, side="right", method="scan"),
-                     in_axes=1, out_axes=1)(end)  # [k, b]
+    owner = jax.vmap(lambda e: jnp.searchsorted(e, slots, side="right", method="scan"))(
+        end.T)  # [b, k]
     owner = jnp.minimum(owner, end.shape[0] - 1)
-    packed = jnp.stack([u0, v0, u1, v1, (r_first - start).astype(dtype),
-                        (w * jnp.where(v1 > v0, 1, -1)).astype(dtype)], axis=-1)  # [s, b, 6]
-    seg = jnp.take_along_axis(packed, owner[..., None], axis=0)  # [k, b, 6]
-    su0, sv0, su1, sv1, row_off, sign = (seg[..., i] for i in range(6))
-    row = slots[:, None] + row_off.astype(jnp.int32)  # r_first + (k - start)
-    live = slots[:, None] < total[None]
-    x = su0 + (row.astype(dtype) - sv0) * (su1 - su0) / jnp.where(sv1 != sv0, sv1 - sv0, 1.0)
+    # Per segment: start point, du/dv, first row - first slot, signed weight (ints exact in f32).
+    slope = (u1 - u0) / jnp.where(v1 != v0, v1 - v0, 1.0)
+    packed = jnp.stack([u0, v0, slope, (r_first - start).astype(dtype),
+                        (w * jnp.where(v1 > v0, 1, -1)).astype(dtype)], axis=-1)  # [n, b, 5]
+    seg = jnp.take_along_axis(packed.transpose(1, 0, 2), owner[..., None], axis=1)  # [b, k, 5]
+    su0, sv0, sslope, row_off, sign = (seg[..., i] for i in range(5))
+    row = slots + row_off.astype(jnp.int32)  # r_first + (k - start)
+    live = slots < total[:, None]
+    x = su0 + (row.astype(dtype) - sv0) * sslope
     col = jnp.clip(jnp.ceil(jnp.clip(x, -1.0, width)).astype(jnp.int32), 0, width)
     sign = jnp.where(live, sign, 0.0).astype(jnp.int16)
 
     # 6. Difference array per image (column `width` is a sink right of every pixel centre);
-    # column-major int16 (|winding| <= front layers), running sum down axis 0.
+    # column-major int16 (|winding| <= front layers), running sum down axis 0 (an associative
+    # scan: ~4x faster on XLA:CPU than jnp.cumsum's reduce_window, measured at 224 x 224).
     def paint(col, row, sign):
         diff = jnp.zeros((width + 1, height), jnp.int16).at[col, row].add(sign, mode="drop")
-        return (jnp.cumsum(diff[:width], axis=0) != 0).T
+        return (jax.lax.associative_scan(jnp.add, diff[:width], axis=0) != 0).T
 
-    masks = jax.vmap(paint)(col.T, row.T, sign.T)  # [b, h, w]
+    masks = jax.vmap(paint)(col, row, sign)  # [b, h, w]
 
     # Overflow (rare): fill the rows whose crossings did not fit (conservative).
     overflow = jnp.maximum(total - budget, 0)
