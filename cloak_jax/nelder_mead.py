@@ -9,7 +9,9 @@ step (n evaluations) runs under a `lax.cond` only when some problem needs it —
 
 Coefficients are the standard ones (Nelder & Mead 1965; scipy's defaults): reflection
 alpha = 1, expansion gamma = 2, contraction rho = 0.5, shrink sigma = 0.5. The initial simplex is
-x0 plus `step[i]` along each axis i. A problem stops (its simplex frozen, no more counted
+x0 plus `step[i]` along each axis i. `adaptive=True` uses the dimension-dependent coefficients
+of Gao & Han (2012) — alpha = 1, gamma = 1 + 2/n, rho = 0.75 - 1/(2n), sigma = 1 - 1/n — which
+stall less in n >= 4 dimensions (scipy's `adaptive` option). A problem stops (its simplex frozen, no more counted
 evaluations) once both hold, as in scipy:
   max_i |x_i - x_best|_inf <= xatol  and  max_i |f_i - f_best| <= fatol;
 all stop at `max_iter`. Shapes: ``B`` problems, ``n`` dimensions.
@@ -24,6 +26,13 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 ALPHA, GAMMA, RHO, SIGMA = 1.0, 2.0, 0.5, 0.5
+
+
+def coefficients(n: int, adaptive: bool) -> tuple[float, float, float, float]:
+    """(alpha, gamma, rho, sigma): standard, or Gao & Han's adaptive ones for dimension n."""
+    if not adaptive:
+        return ALPHA, GAMMA, RHO, SIGMA
+    return 1.0, 1.0 + 2.0 / n, 0.75 - 1.0 / (2.0 * n), 1.0 - 1.0 / n
 
 
 class NMResult(NamedTuple):
@@ -46,10 +55,12 @@ def nelder_mead_batch(
     max_iter: int = 200,
     xatol: float = 1e-4,
     fatol: float = 1e-6,
+    adaptive: bool = False,
 ) -> NMResult:
     """Minimise B independent problems at once; `f` maps [B, n] points to [B] values (pure)."""
     x0 = jnp.asarray(x0)
     B, n = x0.shape
+    alpha, gamma, rho, sigma = coefficients(n, adaptive)
     step = jnp.broadcast_to(jnp.asarray(step, x0.dtype), (n,))
     simplex = jnp.concatenate([x0[:, None, :], x0[:, None, :] + jnp.diag(step)[None]], axis=1)  # B n+1 n
     fs = jax.vmap(f, in_axes=1, out_axes=1)(simplex)  # B n+1
@@ -73,7 +84,7 @@ def nelder_mead_batch(
         best, worst = xs[:, 0], xs[:, -1]
         f_best, f_second, f_worst = fs[:, 0], fs[:, -2], fs[:, -1]
         c = jnp.mean(xs[:, :-1], axis=1)
-        xr = c + ALPHA * (c - worst)
+        xr = c + alpha * (c - worst)
         fr = f(xr)
         # Second point per problem: expansion if the reflection beat the best, else a contraction
         # (outside if it beat the worst, inside otherwise). Accepting xr needs no second point.
@@ -81,8 +92,8 @@ def nelder_mead_batch(
         accept_r = (fr >= f_best) & (fr < f_second)
         outside = (fr >= f_second) & (fr < f_worst)
         x2 = jnp.where(
-            expand[:, None], c + GAMMA * (xr - c),
-            jnp.where(outside[:, None], c + RHO * (xr - c), c + RHO * (worst - c)),
+            expand[:, None], c + gamma * (xr - c),
+            jnp.where(outside[:, None], c + rho * (xr - c), c + rho * (worst - c)),
         )
         f2 = f(x2)
         take2 = (expand & (f2 < fr)) | (outside & (f2 <= fr)) | (~expand & ~accept_r & ~outside & (f2 < f_worst))
@@ -96,7 +107,7 @@ def nelder_mead_batch(
 
         def do_shrink(xf):
             xs, fs = xf
-            shrunk = best[:, None] + SIGMA * (xs[:, 1:] - best[:, None])
+            shrunk = best[:, None] + sigma * (xs[:, 1:] - best[:, None])
             f_shrunk = jax.vmap(f, in_axes=1, out_axes=1)(shrunk)
             xs = jnp.where(shrink[:, None, None], xs.at[:, 1:].set(shrunk), xs)
             fs = jnp.where(shrink[:, None], fs.at[:, 1:].set(f_shrunk), fs)
@@ -122,7 +133,8 @@ def nelder_mead(
     max_iter: int = 200,
     xatol: float = 1e-4,
     fatol: float = 1e-6,
+    adaptive: bool = False,
 ) -> NMResult:
     """Minimise one problem f: [n] -> scalar from x0 (jittable; vmap-able, see module doc)."""
-    res = nelder_mead_batch(jax.vmap(f), jnp.asarray(x0)[None], step, max_iter, xatol, fatol)
+    res = nelder_mead_batch(jax.vmap(f), jnp.asarray(x0)[None], step, max_iter, xatol, fatol, adaptive)
     return jax.tree.map(lambda a: a[0], res)

@@ -1,7 +1,7 @@
 """Silhouette Calibration: per-episode wrist-camera extrinsics from the episode's own frames.
 
 Public entry points: `calibrate_episode`, `calibrate_episodes`, `flag_outliers`,
-`pseudo_gt_mask`, `Crop`, `CalibrationOptions`, `CalibrationResult`; synthetic ground-truth
+`pseudo_gt_mask`, `Crop`, `write_table`, `CalibrationOptions`, `CalibrationResult`; synthetic ground-truth
 episodes in `cloak_jax.calibration.synthetic`.
 """
 
@@ -13,6 +13,7 @@ from cloak_jax.calibration.calibrate import (
     flag_outliers,
     pose_errors,
     pose_from_params,
+    write_table,
 )
 from cloak_jax.calibration.pseudo_gt import Crop, pseudo_gt_mask
 
@@ -26,4 +27,5 @@ __all__ = [
     "pose_errors",
     "pose_from_params",
     "pseudo_gt_mask",
+    "write_table",
 ]

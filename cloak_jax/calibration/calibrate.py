@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
+from pathlib import Path
 from typing import Sequence
 
 import jax
@@ -50,9 +52,12 @@ class CalibrationOptions:
     step_deg: float = 2.0  # initial simplex step, rotation (deg)
     xatol: float = 0.05  # stop when the simplex spans <= 0.05 mm / 0.05 deg ...
     fatol: float = 1e-4  # ... and its losses differ by <= 1e-4 (one pixel of IoU at ~1e4 px)
-    supersample: int = 1  # render at s x resolution and average-pool: fractional coverage (soft IoU)
+    supersample: int = 2  # render at s x resolution and average-pool: fractional coverage (soft IoU)
     min_open_frames: int = 3  # fewer open frames: flagged, not calibrated
     restarts: int = 2  # re-run Nelder–Mead from its result with a fresh simplex (escapes stalls)
+    n_starts: int = 1  # independent initial simplices per episode, best kept (x evaluations)
+    adaptive: bool = True  # Gao & Han's dimension-adaptive Nelder–Mead coefficients
+    seed: int = 0  # for the displaced starts
 
     def crop_for(self, height: int, width: int) -> Crop:
         crop = self.crop or Crop.fraction(height, width, top=0.6, left=0.25)
@@ -71,15 +76,31 @@ class CalibrationResult:
     status: str  # "ok" or the reason the episode was not calibrated
     outlier: bool = False  # set by `flag_outliers`
 
-    def row(self) -> dict:
-        """One table row: pose as xyz + quat_wxyz, loss, iterations, convergence, flags."""
-        return dict(
-            xyz=self.T_ee_cam[:3, 3].round(6).tolist(),
-            quat_wxyz=tf.matrix_to_quat_wxyz(self.T_ee_cam[:3, :3]).round(7).tolist(),
-            loss=float(self.loss), n_iter=int(self.n_iter), n_evals=int(self.n_evals),
+    def row(self, episode_index: int | None = None) -> dict:
+        """One table row (JSON-ready): pose as xyz + quat_wxyz, loss, iterations, flags."""
+        row = {} if episode_index is None else dict(episode_index=int(episode_index))
+        row.update(
+            T_ee_cam_xyz=[float(v) for v in self.T_ee_cam[:3, 3].round(7)],
+            T_ee_cam_quat_wxyz=[float(v) for v in tf.matrix_to_quat_wxyz(self.T_ee_cam[:3, :3]).round(8)],
+            loss=float(self.loss), iterations=int(self.n_iter), loss_evals=int(self.n_evals),
             converged=bool(self.converged), n_open_frames=int(self.n_open_frames),
-            status=self.status, outlier=bool(self.outlier),
+            outlier=bool(self.outlier), status=self.status,
         )
+        return row
+
+
+def write_table(path, results: Sequence[CalibrationResult], episode_index: Sequence[int] | None = None):
+    """Write the per-episode table as JSON lines (one `CalibrationResult.row` per line); returns
+    the path. `episode_index` defaults to 0..E-1. The training data reader reads this file."""
+    path = Path(path)
+    idx = range(len(results)) if episode_index is None else list(episode_index)
+    if len(idx) != len(results):
+        raise ValueError(f"episode_index has {len(idx)} entries for {len(results)} results")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w") as f:
+        for i, r in zip(idx, results):
+            f.write(json.dumps(r.row(i)) + "\n")
+    return path
 
 
 # ----------------------------------------------------------------------------- pose parameterisation
@@ -146,24 +167,83 @@ def _coverage(renderer, qpos, T, K, height, width, s: int):
 # ----------------------------------------------------------------------------- the batched solve
 
 
-def _solve_shard(renderer, q_open, T0, K, gt, crop_mask, *, height, width, opts: CalibrationOptions):
-    """Nelder–Mead for a shard of episodes: T0 [E, 4, 4], K [E, 3, 3], gt [E, H, W]."""
-    E = T0.shape[0]
+def _solve_shard(renderer, q_open, T0, K, gt, *, height, width, opts: CalibrationOptions):
+    """Nelder–Mead for a shard of episodes: T0 [E, 4, 4], K [E, 3, 3], gt [E, H, W] (the crop).
 
-    def loss(x):  # [E, 6] -> [E]
-        T = pose_from_params(x, T0)
-        cov = _coverage(renderer, jnp.broadcast_to(q_open, (E,) + q_open.shape), T, K, height, width,
-                        opts.supersample)
-        return 1.0 - iou_in_crop(cov, gt, crop_mask)
+    Stage 1 runs `n_starts` simplices per episode side by side (the first at the initial pose,
+    the others displaced by +-step along random axes) and keeps each episode's best; then
+    `restarts` fresh simplices, each half the previous size, around the best point so far (a
+    `fori_loop`: compile time does not grow with `restarts`).
+    """
+    E = T0.shape[0]
+    S = opts.n_starts
+
+    def make_loss(target, T0s, Ks):
+        def loss(x):  # [B, 6] -> [B]
+            T = pose_from_params(x, T0s)
+            q = jnp.broadcast_to(q_open, (x.shape[0],) + q_open.shape)
+            cov = _coverage(renderer, q, T, Ks, height, width, opts.supersample)
+            return 1.0 - iou_in_crop(cov, target, 1.0)
+        return loss
 
     step = jnp.array([opts.step_mm] * 3 + [opts.step_deg] * 3, jnp.float32)
-    x = jnp.zeros((E, 6), jnp.float32)
-    n_iter = n_evals = 0
-    for r in range(1 + opts.restarts):
-        # each restart: a fresh simplex around the best point so far, half the previous size
-        res = nelder_mead_batch(loss, x, step * 0.5**r, opts.max_iter, opts.xatol, opts.fatol)
-        x, n_iter, n_evals = res.x, n_iter + res.n_iter, n_evals + res.n_evals
-    return pose_from_params(x, T0), res.fun, res.converged, n_iter, n_evals
+    nm = functools.partial(nelder_mead_batch, max_iter=opts.max_iter, xatol=opts.xatol, fatol=opts.fatol,
+                           adaptive=opts.adaptive)
+    # stage 1: S starts per episode, flattened to S * E problems (start-major)
+    offsets = jnp.zeros((S, 6), jnp.float32)
+    if S > 1:
+        signs = jax.random.rademacher(jax.random.key(opts.seed), (S - 1, 6), jnp.float32)
+        offsets = offsets.at[1:].set(signs * step)
+    x0 = jnp.broadcast_to(offsets[:, None], (S, E, 6)).reshape(S * E, 6)
+    rep = lambda a: jnp.concatenate([a] * S, axis=0)  # noqa: E731
+    res = nm(make_loss(rep(gt), rep(T0), rep(K)), x0, step)
+    fun = res.fun.reshape(S, E)
+    best = jnp.argmin(fun, axis=0)
+    pick = lambda a: a.reshape((S, E) + a.shape[1:])[best, jnp.arange(E)]  # noqa: E731
+    state = (pick(res.x), pick(res.fun), pick(res.converged),
+             res.n_iter.reshape(S, E).sum(0), res.n_evals.reshape(S, E).sum(0))
+    loss = make_loss(gt, T0, K)
+
+    def restart(r, st):
+        x, _, _, n_iter, n_evals = st
+        res = nm(loss, x, step * 0.5 ** (r + 1).astype(jnp.float32))
+        return res.x, res.fun, res.converged, n_iter + res.n_iter, n_evals + res.n_evals
+
+    x, fun, conv, n_iter, n_evals = jax.lax.fori_loop(0, opts.restarts, restart, state)
+    return pose_from_params(x, T0), fun, conv, n_iter, n_evals
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled_solver(renderer, height: int, width: int, opts: CalibrationOptions, devices: tuple):
+    """The jitted, episode-sharded solver (cached: one trace per batch shape, not per call)."""
+    mesh = Mesh(np.array(devices), ("episodes",))
+    solve = functools.partial(_solve_shard, renderer, height=height, width=width, opts=opts)
+    return jax.jit(_shard_map(
+        solve, mesh=mesh, in_specs=(P(), P("episodes"), P("episodes"), P("episodes")),
+        out_specs=(P("episodes"),) * 5, check_vma=False))
+
+
+def _sharded_solve(renderer, q_open, T0, K, gt, H, W, opts):
+    """Shard the episode axis over all local devices (padding to a multiple of their count)."""
+    devices = tuple(jax.local_devices())
+    E = len(T0)
+    pad = (-E) % len(devices)
+    if pad:  # repeat the last episode; its duplicate results are dropped
+        T0, K, gt = (np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in (T0, K, gt))
+    fn = _compiled_solver(renderer, H, W, opts, devices)
+    out = fn(q_open, jnp.asarray(T0, jnp.float32), jnp.asarray(K, jnp.float32), jnp.asarray(gt))
+    return [np.asarray(o)[:E] for o in out]
+
+
+def _options(options: CalibrationOptions | None, kw: dict) -> CalibrationOptions:
+    names = {f.name for f in dataclasses.fields(CalibrationOptions)}
+    bad = sorted(set(kw) - names)
+    if bad:
+        import difflib
+
+        hints = [f"{b!r} (did you mean {difflib.get_close_matches(b, names, 1, 0.0)[0]!r}?)" for b in bad]
+        raise ValueError(f"unknown calibration option(s) {', '.join(hints)}; options: {sorted(names)}")
+    return dataclasses.replace(options or CalibrationOptions(), **kw)
 
 
 def calibrate_episodes(
@@ -184,7 +264,7 @@ def calibrate_episodes(
     A bad episode (mismatched lengths, too few open frames, an empty pseudo-GT such as all-black
     frames) is flagged in its result's `status` and never stops the batch.
     """
-    opts = dataclasses.replace(options or CalibrationOptions(), **kw)
+    opts = _options(options, kw)
     E = len(episodes)
     if E == 0:
         return []
@@ -245,31 +325,22 @@ def calibrate_episodes(
     idx = np.flatnonzero(ok)
     renderer = mask_renderer(embodiment)
     q_open = jnp.asarray(embodiment.qpos(embodiment.arm_home(), 0.0), jnp.float32)
+    # The loss lives inside the crop, so render only the crop: the same pixels (pixel-centre rule)
+    # with the principal point moved by the crop's corner.
+    ch, cw = crop.bottom - crop.top, crop.right - crop.left
+    K_crop = K[idx].copy()
+    K_crop[:, 0, 2] -= crop.left
+    K_crop[:, 1, 2] -= crop.top
+    gt_crop = gt[idx][:, crop.top:crop.bottom, crop.left:crop.right]
+    # Solve a fixed-size batch (bad episodes replaced by copies of a good one, results dropped)
+    # so every call with E episodes reuses one compiled solver.
+    fill = np.concatenate([np.arange(len(idx)), np.zeros(E - len(idx), int)])
     T_opt, loss, conv, n_iter, n_evals = _sharded_solve(
-        renderer, q_open, T0[idx], K[idx], gt[idx], crop.as_mask(H, W), H, W, opts)
+        renderer, q_open, T0[idx][fill], K_crop[fill], gt_crop[fill], ch, cw, opts)
     for j, i in enumerate(idx):
         results[i] = CalibrationResult(np.asarray(T_opt[j], np.float64), float(loss[j]), bool(conv[j]),
                                        int(n_iter[j]), int(n_evals[j]), int(n_open[i]), "ok")
     return results
-
-
-def _sharded_solve(renderer, q_open, T0, K, gt, crop_mask, H, W, opts):
-    """Shard the episode axis over all local devices (padding to a multiple of their count)."""
-    devices = np.array(jax.local_devices())
-    nd = len(devices)
-    E = len(T0)
-    pad = (-E) % nd
-    if pad:  # repeat the last episode; its duplicate results are dropped
-        T0, K, gt = (np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in (T0, K, gt))
-    mesh = Mesh(devices, ("episodes",))
-    solve = functools.partial(_solve_shard, renderer, height=H, width=W, opts=opts)
-    fn = jax.jit(_shard_map(
-        lambda q, t, k, g, c: solve(q, t, k, g, c), mesh=mesh,
-        in_specs=(P(), P("episodes"), P("episodes"), P("episodes"), P()),
-        out_specs=(P("episodes"),) * 5, check_vma=False))
-    out = fn(q_open, jnp.asarray(T0, jnp.float32), jnp.asarray(K, jnp.float32), jnp.asarray(gt),
-             jnp.asarray(crop_mask))
-    return [np.asarray(o)[:E] for o in out]
 
 
 def calibrate_episode(
