@@ -20,6 +20,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import jax
 import orbax.checkpoint as ocp
 
 from cloak_jax.train.config import TrainConfig
@@ -59,7 +60,8 @@ def prepare_dir(config: TrainConfig) -> Path:
     if has_ckpt and not config.resume:
         raise CheckpointDirError(f"{path} already holds checkpoints of this config: pass --resume to continue "
                                  "the run, or --overwrite to start over.")
-    run_file.write_text(json.dumps(mine, indent=1, sort_keys=True))
+    if jax.process_index() == 0:  # multi-host: one writer
+        run_file.write_text(json.dumps(mine, indent=1, sort_keys=True))
     return path
 
 

@@ -45,6 +45,7 @@ class TrainConfig:
     model: str = "debug"  # cloak_jax.model config name: debug | tiny | small | pi05
     compute_dtype: str | None = None  # override the model's compute dtype (float32 | bfloat16); params stay float32
     remat: bool | None = None  # override the model's remat (rematerialize scanned layers in backward)
+    max_token_len: int | None = None  # override the model's prompt token budget (must fit the data's prompts)
     init_weights: str | None = None  # openpi pi0.5 params dir (orbax) to start from; None: random init
     seed: int = 0  # root PRNG seed: init, per-step noise and augmentation keys
 
@@ -116,11 +117,11 @@ class TrainConfig:
         return dataclasses.replace(self, **kw)
 
     def model_config(self):
-        """The `cloak_jax.model.ModelConfig` this run trains (with the dtype/remat overrides)."""
+        """The `cloak_jax.model.ModelConfig` this run trains (with the dtype/remat/token overrides)."""
         from cloak_jax.model import get_config as get_model_config
 
         cfg = get_model_config(self.model)
-        over = {k: v for k, v in (("compute_dtype", self.compute_dtype), ("remat", self.remat)) if v is not None}
+        over = {k: getattr(self, k) for k in ("compute_dtype", "remat", "max_token_len") if getattr(self, k) is not None}
         return cfg.replace(**over) if over else cfg
 
     def fingerprint(self) -> dict[str, Any]:

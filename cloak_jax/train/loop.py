@@ -155,13 +155,16 @@ def train(config: TrainConfig, data: Data | None = None, devices=None) -> list[d
         state = jax.device_put(state, state_sh)
     metrics_path = path / METRICS_FILE
     rows = _read_rows(metrics_path, upto=start)
-    _write_rows(metrics_path, rows)
+    if jax.process_index() == 0:
+        _write_rows(metrics_path, rows)
 
     step_fn = make_train_step(config, model_config, graphdef, tx, pipeline, state_sharding=state_sh,
                               batch_sharding=batch_sh)
     eval_fn = make_eval_step(config, model_config, graphdef, pipeline)
     val_key = rng_streams(config.seed)["val"]
-    val_batches = [sharding.shard_batch(check_batch(b, model_config, config.batch_size), mesh) for b in data.val]
+    local_batch = config.batch_size // jax.process_count()  # rows each process loads
+    lead = jax.process_index() == 0  # the process that writes metrics and the plot
+    val_batches = [sharding.shard_batch(check_batch(b, model_config, local_batch), mesh) for b in data.val]
 
     def validate(state) -> dict[str, float]:
         params = state.ema if state.ema is not None else state.params
@@ -170,19 +173,20 @@ def train(config: TrainConfig, data: Data | None = None, devices=None) -> list[d
 
     def log(row: dict) -> None:
         rows.append(row)
-        with open(metrics_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
+        if lead:
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps(row) + "\n")
 
     if start == 0 and val_batches:
         log({"step": 0, **validate(state)})
     bar = None
-    if config.progress:
+    if config.progress and lead:
         from tqdm import tqdm
 
         bar = tqdm(total=config.num_train_steps, initial=start, desc=config.name, unit="step", dynamic_ncols=True)
     t0 = time.perf_counter()
     for s in range(start + 1, config.num_train_steps + 1):
-        batch = sharding.shard_batch(check_batch(next(data.train), model_config, config.batch_size), mesh)
+        batch = sharding.shard_batch(check_batch(next(data.train), model_config, local_batch), mesh)
         state, metrics = step_fn(state, batch)
         last = s == config.num_train_steps
         row: dict[str, Any] = {}
@@ -202,7 +206,8 @@ def train(config: TrainConfig, data: Data | None = None, devices=None) -> list[d
     if bar is not None:
         bar.close()
     ckpt.close()
-    plot_losses(rows, path / "loss.png", f"{config.name} ({config.variant}, model {config.model})")
+    if lead:
+        plot_losses(rows, path / "loss.png", f"{config.name} ({config.variant}, model {config.model})")
     return rows
 
 

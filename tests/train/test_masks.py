@@ -125,7 +125,11 @@ def test_patch_masks_reach_the_model_through_the_jitted_step(toy):
     loss = jax.jit(lambda p, k, x: nnx.merge(graphdef, p).compute_loss(k, x))
     want, without = float(loss(state.params, k_noise, mb)), float(loss(state.params, k_noise, unmasked))
     step = make_train_step(cfg, mcfg, graphdef, tx, pipeline("cloak"))
-    _, metrics = step(state, batch)
+    state1, metrics = step(jax.tree.map(jnp.copy, state), batch)
+    with jax.transfer_guard("disallow"):  # no hidden host<->device transfer inside the step
+        state2, _ = step(state1, batch)
+    assert step._cache_size() == 1, "the step traced once for two calls"
+    assert int(state2.step) == 2
     assert float(metrics["loss"]) == pytest.approx(want, rel=1e-6)
     assert abs(want - without) > 1e-4, "masking must change the loss for this test to mean anything"
     assert float(metrics["mask_frac"]) == pytest.approx(float(np.mean(np.asarray(wm.patch_mask))))
