@@ -107,7 +107,7 @@ def main() -> None:
     frames = toy_frames(max(1, args.batch // 16), 16, max_token_len=mcfg.max_token_len, seed=0)
     frames = {k: v[: args.batch] for k, v in frames.items()}
     if len(frames["wrist"]) < args.batch:
-        raise SystemExit(f"--batch {args.batch}: use a multiple of 16")
+        raise SystemExit(f"--batch {args.batch}: too few toy frames (internal error)")
     print(f"device: {jax.devices()[0].device_kind} x {jax.device_count()}; model {args.model}, batch {args.batch}")
     rows = []
     for v in args.variants:

@@ -62,3 +62,18 @@ def test_bad_values_are_named():
     with pytest.raises(ValueError, match="compute_dtype"):
         TrainConfig(compute_dtype="fp16")
     assert dataclasses.is_dataclass(TrainConfig)
+
+
+def test_train_cli_typo_names_the_closest_config():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[2] / "experiments" / "train.py"
+    spec = importlib.util.spec_from_file_location("train_cli", path)
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    assert cli.split_config_arg(["--num-train-steps", "3", "--config=debug_noaug"]) == ("debug_noaug", ["--num-train-steps", "3"])
+    with pytest.raises(SystemExit, match="did you mean 'debug_overlap'"):
+        cli.main(["--config", "debug_overlpa"])
+    with pytest.raises(SystemExit, match="usage"):
+        cli.main(["--num-train-steps", "3"])
