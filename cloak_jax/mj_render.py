@@ -1,55 +1,121 @@
-"""MuJoCo's own renderer for an embodiment's wrist camera (host side, EGL/OSMesa headless).
+"""MuJoCo's own renderer for any OpenCV pinhole camera (host side, EGL/OSMesa headless).
 
-Used for figures (the quickstart's contact sheet) and as the independent reference that our
-JAX rasterizer is checked against. Set ``MUJOCO_GL=egl`` (or ``osmesa``) before importing mujoco
-on a machine without a display.
+The one home of "set a MuJoCo camera from a pinhole K": `set_scene_camera` writes the OpenGL
+camera of a built scene (`mjvGLCamera`: pose and frustum) after `update_scene`, so the frustum is
+exactly the one implied by K under the pixel-centre convention (OpenCV integer pixel (u, v) is the
+pixel's centre; its left edge is u - 0.5), off-centre principal point included:
+
+    left = znear * (-0.5 - cx) / fx      right = znear * (W - 0.5 - cx) / fx
+    top  = znear * (cy + 0.5) / fy       bottom = -znear * (H - 0.5 - cy) / fy
+
+OpenGL looks along -z with y up, so the GL camera's forward is OpenCV +z and its up is OpenCV -y.
+(A MuJoCo model camera has only `fovy` and a centred principal point, so it cannot hold a general
+K; nothing here uses it.) Used by the quickstart's contact sheet (`render_wrist_rgb`), by the
+rasterizer's reference (`cloak_jax.raster.MujocoMaskRenderer`) and by its figure.
+
+Set ``MUJOCO_GL=egl`` (or ``osmesa``) before importing mujoco on a machine without a display.
 """
 
 from __future__ import annotations
 
 import copy
-import math
 
 import mujoco
 import numpy as np
 
 from cloak_jax import transforms as tf
-from cloak_jax.robots import WRIST_CAMERA, Embodiment
+from cloak_jax.robots import Embodiment
 
 
-def wrist_model(emb: Embodiment, T_ee_cam=None, K=None, height: int | None = None) -> mujoco.MjModel:
-    """A copy of the embodiment's model whose ``wrist`` camera sits at `T_ee_cam` (OpenCV frame).
+def check_K(K, height: int, width: int) -> np.ndarray:
+    """K as float64 [3, 3]; ValueError unless it is a zero-skew pinhole matrix for this size.
 
-    With `K` and `height`, the camera's vertical field of view is set from fy (the principal
-    point stays centred: good for figures; the rasterizer's reference render sets it exactly).
+    The principal point must lie inside the image (a K for another resolution usually fails).
     """
-    m = copy.deepcopy(emb.mj_model)
-    cam = m.camera(WRIST_CAMERA).id
-    if T_ee_cam is not None:
-        T = np.asarray(T_ee_cam, dtype=np.float64)
-        if not tf.is_rigid(T):
-            raise ValueError("T_ee_cam must be a 4 x 4 rigid transform")
-        m.cam_pos[cam] = T[:3, 3]
-        m.cam_quat[cam] = tf.matrix_to_quat_wxyz(T[:3, :3] @ tf.R_CV_MJ)
-    if K is not None:
-        if height is None:
-            raise ValueError("wrist_model: pass height with K")
-        m.cam_fovy[cam] = math.degrees(2 * math.atan(height / 2 / float(np.asarray(K)[1, 1])))
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"K must be a finite 3 x 3 matrix, got shape {K.shape}")
+    if not (np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0 and K[0, 1] == 0):
+        raise ValueError("K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (OpenGL has no skew)")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError("K must have positive focal lengths")
+    if not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height):
+        raise ValueError(f"K's principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) is outside the "
+                         f"{height} x {width} (H x W) image: K is for another resolution?")
+    return K
+
+
+def set_scene_camera(scene: mujoco.MjvScene, T_world_cam, K, height: int, width: int,
+                     znear: float, zfar: float) -> None:
+    """Make `scene` render through the OpenCV camera (T_world_cam [4, 4], K [3, 3]).
+
+    Call after `Renderer.update_scene` (which overwrites the scene camera) and before `render`.
+    znear, zfar: clip planes in m along the optical axis.
+    """
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    if not tf.is_rigid(T):
+        raise ValueError("T_world_cam must be a 4 x 4 rigid transform")
+    K = check_K(K, height, width)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    n = float(znear)
+    left, right = n * (-0.5 - cx) / fx, n * (width - 0.5 - cx) / fx
+    top, bottom = n * (cy + 0.5) / fy, -n * (height - 0.5 - cy) / fy
+    for cam in scene.camera:  # both eyes of the (mono) stereo pair
+        cam.pos[:] = T[:3, 3]
+        cam.forward[:] = T[:3, 2]  # optical axis, +z of OpenCV
+        cam.up[:] = -T[:3, 1]  # OpenCV y points down
+        cam.frustum_near = n
+        cam.frustum_far = float(zfar)
+        cam.frustum_center = 0.5 * (left + right)
+        cam.frustum_width = 0.5 * (right - left)
+        cam.frustum_bottom = bottom
+        cam.frustum_top = top
+        cam.orthographic = 0
+
+
+def clip_planes(m: mujoco.MjModel) -> tuple[float, float]:
+    """MuJoCo's own (znear, zfar) in m: `vis.map.znear / zfar * stat.extent`."""
+    return float(m.vis.map.znear * m.stat.extent), float(m.vis.map.zfar * m.stat.extent)
+
+
+def offscreen_model(m: mujoco.MjModel, height: int, width: int) -> mujoco.MjModel:
+    """`m` itself if its offscreen buffer holds height x width, else a copy with a larger one."""
+    if m.vis.global_.offwidth >= width and m.vis.global_.offheight >= height:
+        return m
+    m = copy.deepcopy(m)
+    m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), width)
+    m.vis.global_.offheight = max(int(m.vis.global_.offheight), height)
     return m
 
 
 def render_wrist_rgb(
     emb: Embodiment, qpos, height: int = 180, width: int = 320, T_ee_cam=None, renderer=None
 ) -> np.ndarray:
-    """The wrist camera's RGB image [height, width, 3] uint8 at one qpos."""
-    m = wrist_model(emb, T_ee_cam, emb.wrist_camera.K(height, width), height)
+    """The wrist camera's RGB image [height, width, 3] uint8 at one qpos.
+
+    T_ee_cam: camera pose in the `wrist_camera.body` frame (OpenCV), default the embodiment's.
+    The intrinsics are `emb.wrist_camera.K(height, width)`, set exactly (`set_scene_camera`).
+    renderer: an optional `mujoco.Renderer` of `emb.mj_model` (or of a copy of it) at
+    height x width, to reuse across calls.
+    """
+    T_ee_cam = emb.wrist_camera.T_ee_cam if T_ee_cam is None else T_ee_cam
+    T_ee_cam = np.asarray(T_ee_cam, dtype=np.float64)
+    if not tf.is_rigid(T_ee_cam):
+        raise ValueError("T_ee_cam must be a 4 x 4 rigid transform")
+    m = emb.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = emb.check_qpos(np.asarray(qpos, dtype=np.float64).reshape(emb.nq))
     mujoco.mj_forward(m, d)
+    body = m.body(emb.wrist_camera.body).id
+    T_world_body = tf.make_T(d.xmat[body].reshape(3, 3), d.xpos[body])
     own = renderer is None
-    r = mujoco.Renderer(m, height, width) if own else renderer
+    r = mujoco.Renderer(offscreen_model(m, height, width), height, width) if own else renderer
+    if (r.height, r.width) != (height, width):
+        raise ValueError(f"renderer is {r.height} x {r.width}, asked for {height} x {width}")
     try:
-        r.update_scene(d, camera=WRIST_CAMERA)
+        r.update_scene(d, camera=-1)
+        set_scene_camera(r.scene, T_world_body @ T_ee_cam, emb.wrist_camera.K(height, width),
+                         height, width, *clip_planes(m))
         return r.render().copy()
     finally:
         if own:

@@ -185,13 +185,18 @@ def test_overflow_is_conservative_and_reported(model, geom_ids):
     assert len(extra_rows) > 0 and m[extra_rows].all()  # the extra pixels are whole rows
 
 
-def test_near_plane_cut(ours, reference, model, geom_ids):
-    """Camera 3 mm above the palm with a 1 cm near plane: the palm is cut; matches MuJoCo."""
-    znear = 0.01
+def _near_plane_view():
+    """Camera 3 mm above the palm with a 1 cm near plane: the palm is cut open."""
     T = np.eye(4)
     T[:3, :3] = np.diag([1.0, -1.0, -1.0])
     T[:3, 3] = [0.01, 0.0, -0.007]  # the palm's top face is at z = -0.01 of the hand
-    q = np.array([0.2, 0.0, 0.1])
+    return np.array([0.2, 0.0, 0.1]), T
+
+
+def test_near_plane_cut(ours, model, geom_ids):
+    """The near plane cuts the palm: matches MuJoCo (which clips at the same plane)."""
+    znear = 0.01
+    q, T = _near_plane_view()
     ref = raster.MujocoMaskRenderer(model, geom_ids, H, W, znear=znear)
     ours_near = raster.MaskRenderer(model, geom_ids, "hand", mode=ours.mode, znear=znear)
     try:
@@ -202,6 +207,25 @@ def test_near_plane_cut(ours, reference, model, geom_ids):
     assert 0 < r.sum() < H * W  # the cut is visible: neither empty nor full
     assert _iou(m, r) >= 0.99
     assert (m ^ r).sum() <= 0.002 * H * W  # culls and clips like OpenGL
+
+
+def test_near_plane_paths_agree(model, geom_ids):
+    """The three exact paths (nothing clipped / straddling faces compacted / all faces) give
+    the same pixels; in one batch, each image is what it is alone, whichever path the batch took."""
+    r = raster.MaskRenderer(model, geom_ids, "hand", znear=0.01)
+    q_cut, T_cut = _near_plane_view()
+    rng = np.random.default_rng(12)
+    cases = [_random_case(rng) for _ in range(3)]  # nothing behind the near plane
+    qs = np.stack([q_cut] + [c[0] for c in cases])
+    Ts = np.stack([T_cut] + [c[1] for c in cases])
+    alone = [np.asarray(r(q, T, K, H, W)) for q, T in zip(qs, Ts)]  # 1st: cut; others: not
+    n_t = r.mesh.num_triangles
+    for slots in (n_t, 64, 2):  # all faces; compacted; too few slots -> all-faces fallback
+        r.cut_slots = slots
+        m, ov = r.render(qs, Ts, K, H, W, return_overflow=True)
+        assert not np.asarray(ov).any()
+        for got, want in zip(np.asarray(m), alone):
+            np.testing.assert_array_equal(got, want)
 
 
 def test_geometry_behind_camera_is_clipped_not_wrapped(model, geom_ids):
@@ -294,6 +318,75 @@ def test_primitive_tessellation_is_closed_and_outward(model):
         # ... and every edge appears once in each direction (closed, consistently wound).
         edges = {(a, b) for a, b, c in f} | {(b, c) for a, b, c in f} | {(c, a) for a, b, c in f}
         assert all((b, a) in edges for a, b in edges)
+
+
+def test_planar_patches_of_a_box_and_a_cylinder(model):
+    """Box: 6 patches (one per side), 12 candidate edges (the diagonals never silhouette).
+    Cylinder (caps are fans around a centre vertex): each cap is one patch, each side quad its
+    own; the cap spokes and the quad diagonals are dropped, the rims and quad sides kept."""
+    box = mesh.prepare(model, [model.geom("palm").id])
+    assert len(box.patch_face) == 6 and len(box.sil_edges) == 12
+    assert len(box.edge_verts) == 18
+    cyl = mesh.prepare(model, [model.geom("f2c").id])
+    slices = 32
+    assert len(cyl.patch_face) == 2 + slices
+    assert len(cyl.sil_edges) == len(cyl.edge_verts) - 2 * slices - slices
+
+
+def test_embodiments_match_mujoco():
+    """Real end-effectors (source and one target): a few random openings and +-1 cm / +-5 deg
+    camera perturbations vs MuJoCo's segmentation, at a small size. (The >= 200-sample
+    acceptance per embodiment is `experiments/bench_raster.py --what iou`.)"""
+    from cloak_jax import robots
+
+    h, w = 72, 128
+    for name in ("franka_robotiq", "yam"):
+        try:
+            emb = robots.load(name)
+        except robots.MissingAssetWheel as err:
+            pytest.skip(str(err))
+        rng = np.random.default_rng(13)
+        g = np.array([0.0, 1.0, rng.uniform()])
+        q = np.asarray(emb.qpos(np.broadcast_to(emb.arm_home(), (3, len(emb.arm_joints))), g))
+        T = np.stack([raster.perturb(emb.wrist_camera.T_ee_cam, rng) for _ in g])
+        Kc = emb.wrist_camera.K(h, w)
+        r = raster.mask_renderer(emb)
+        masks, ov = r.render(q, T, Kc, h, w, return_overflow=True)
+        assert not np.asarray(ov).any()
+        ref = raster.MujocoMaskRenderer(emb.mj_model, emb.ee_geoms, h, w, znear=r.znear)
+        try:
+            for m, qi, Ti in zip(np.asarray(masks), q, T):
+                ref.set_state(qi)
+                want = ref.render(ref.body_pose(emb.wrist_camera.body) @ Ti, Kc)
+                assert want.sum() > 200, name
+                assert _iou(m, want) >= 0.98, name  # >= 0.99 at 180 x 320 (bench)
+        finally:
+            ref.close()
+
+
+def test_render_wrist_rgb_uses_the_exact_pinhole():
+    """A small white sphere at a known point lands where K projects it, off-centre principal
+    point included (a fovy-only, centred camera would put it ~14 px off)."""
+    from cloak_jax import mj_render
+
+    xml = """<mujoco><asset><material name='glow' emission='1' rgba='1 1 1 1'/></asset>
+      <worldbody><body name='ee'><joint type='slide'/>
+      <geom type='sphere' size='0.01' pos='0.03 -0.02 0.3' material='glow'
+            contype='0' conaffinity='0'/></body></worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    K_off = np.array([[100.0, 0, 75.0], [0, 100.0, 40.0], [0, 0, 1]])  # 96 x 128, off centre
+    emb = types.SimpleNamespace(
+        mj_model=m, nq=1, check_qpos=lambda q: np.asarray(q),
+        wrist_camera=types.SimpleNamespace(body="ee", T_ee_cam=np.eye(4), K=lambda h, w: K_off))
+    rgb = mj_render.render_wrist_rgb(emb, np.zeros(1), H, W)
+    assert rgb.shape == (H, W, 3) and rgb.dtype == np.uint8
+    bright = rgb.max(axis=2) > 60
+    v, u = np.nonzero(bright)
+    assert 20 <= len(u) <= 60  # a disk of radius ~3.3 px
+    want = K_off @ np.array([0.03, -0.02, 0.3])
+    np.testing.assert_allclose([u.mean(), v.mean()], want[:2] / want[2], atol=0.6)
+    with pytest.raises(ValueError, match="principal point"):
+        mj_render.check_K(K_off * [[1, 1, 3], [1, 1, 3], [1, 1, 1]], H, W)
 
 
 # --- bad input ------------------------------------------------------------------------------

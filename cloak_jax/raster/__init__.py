@@ -2,18 +2,19 @@
 
 Public API: `render_mask` (one call for any batch), `MaskRenderer` (the same, for a model and
 geom set given directly), `MujocoMaskRenderer` (MuJoCo's segmentation render: the reference),
-`write_overlay_png` (the figure). Conventions are in `kernel.py` (coverage rule) and
+`save_mask_overlays` (the figure). Conventions are in `kernel.py` (coverage rule) and
 `render.py` (frames, batching).
 """
 
-from cloak_jax.raster.figure import overlay, write_overlay_png
+from cloak_jax.raster.figure import overlay, overlay_panels, save_mask_overlays
 from cloak_jax.raster.kernel import dilate
 from cloak_jax.raster.mesh import Mesh, prepare
 from cloak_jax.raster.reference import MujocoMaskRenderer
 from cloak_jax.raster.render import (MaskRenderer, check_intrinsics, check_rigid,
-                                     mask_renderer, render_mask)
+                                     mask_renderer, perturb, probe_views, render_mask)
 
 __all__ = [
     "MaskRenderer", "Mesh", "MujocoMaskRenderer", "check_intrinsics", "check_rigid", "dilate",
-    "mask_renderer", "overlay", "prepare", "render_mask", "write_overlay_png",
+    "mask_renderer", "overlay", "overlay_panels", "perturb", "prepare", "probe_views",
+    "render_mask", "save_mask_overlays",
 ]

@@ -5,15 +5,10 @@ any of the given geoms is the front-most object, for a camera given exactly as o
 takes it (OpenCV optical frame `T_world_cam`, pinhole `K`). It is the accuracy bar of
 `cloak_jax.raster` (tests, `experiments/bench_raster.py`) and the baseline of its benchmark.
 
-How the camera is set, and why: instead of MuJoCo's model-camera intrinsics we write the OpenGL
-camera of the scene (`mjvGLCamera`: pose and frustum) directly after `mjv_updateScene`, so the
-frustum is the one implied by K under the pixel-centre convention (OpenCV integer pixel (u, v) is
-the centre of the pixel; its left edge is u - 0.5), including an off-centre principal point:
+The camera is set exactly from (T_world_cam, K) by `cloak_jax.mj_render.set_scene_camera` (the
+OpenGL frustum implied by K under the pixel-centre convention; MuJoCo's model cameras only have
+a fovy), the same code that renders the quickstart's wrist views.
 
-    left = znear * (-0.5 - cx) / fx      right = znear * (W - 0.5 - cx) / fx
-    top  = znear * (cy + 0.5) / fy       bottom = -znear * (H - 0.5 - cy) / fy
-
-OpenGL looks along -z with y up, so the GL camera axes are `R_world_cam @ diag(1, -1, -1)`.
 Geoms that are not in the mask set are moved to a hidden geom group (in a private copy of the
 model) so they cannot occlude the end-effector, exactly as our union-without-depth-test cannot;
 sites are hidden for the same reason. Multisampling is turned off so coverage is decided at
@@ -26,6 +21,8 @@ import copy
 
 import mujoco
 import numpy as np
+
+from cloak_jax.mj_render import clip_planes, offscreen_model, set_scene_camera
 
 _HIDDEN_GROUP = 5  # geom group (0..5) that the reference scene option switches off
 
@@ -55,8 +52,9 @@ class MujocoMaskRenderer:
         self.model = m
         self.data = mujoco.MjData(m)
         self.height, self.width = int(height), int(width)
-        self.znear = float(m.vis.map.znear * m.stat.extent) if znear is None else float(znear)
-        self.zfar = float(m.vis.map.zfar * m.stat.extent) if zfar is None else float(zfar)
+        mj_near, mj_far = clip_planes(m)
+        self.znear = mj_near if znear is None else float(znear)
+        self.zfar = mj_far if zfar is None else float(zfar)
         self.option = mujoco.MjvOption()
         self.option.geomgroup[:] = 1
         self.option.geomgroup[_HIDDEN_GROUP] = 0
@@ -85,30 +83,12 @@ class MujocoMaskRenderer:
         return T
 
     def _set_camera(self, scene: mujoco.MjvScene, T_world_cam: np.ndarray, K: np.ndarray):
-        T = np.asarray(T_world_cam, dtype=np.float64)
-        K = np.asarray(K, dtype=np.float64)
-        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-        n, H, W = self.znear, self.height, self.width
-        left, right = n * (-0.5 - cx) / fx, n * (W - 0.5 - cx) / fx
-        top, bottom = n * (cy + 0.5) / fy, -n * (H - 0.5 - cy) / fy
-        for cam in scene.camera:  # both eyes of the (mono) stereo pair
-            cam.pos[:] = T[:3, 3]
-            cam.forward[:] = T[:3, 2]  # optical axis, +z of OpenCV
-            cam.up[:] = -T[:3, 1]  # OpenCV y points down
-            cam.frustum_near = n
-            cam.frustum_far = self.zfar
-            cam.frustum_center = 0.5 * (left + right)
-            cam.frustum_width = 0.5 * (right - left)
-            cam.frustum_bottom = bottom
-            cam.frustum_top = top
-            cam.orthographic = 0
+        set_scene_camera(scene, T_world_cam, K, self.height, self.width, self.znear, self.zfar)
 
     def render_rgb(self, T_world_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
         """uint8 [height, width, 3]: MuJoCo's colour render of the whole model, same camera."""
         if self._rgb_renderer is None:
-            m = copy.deepcopy(self._source_model)
-            m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), self.width)
-            m.vis.global_.offheight = max(int(m.vis.global_.offheight), self.height)
+            m = offscreen_model(self._source_model, self.height, self.width)
             d = mujoco.MjData(m)
             self._rgb_renderer = (mujoco.Renderer(m, self.height, self.width), m, d)
         r, m, d = self._rgb_renderer

@@ -167,16 +167,18 @@ class MaskRenderer:
     mode: "exact" (default; silhouette-edge winding, `winding.py`) or "spans" (every triangle on
       every row, `kernel.py`: the same pixels, ~50x slower, no budget; also supports
       cull_back=False). Both rasterize MuJoCo's meshes unsimplified.
-    budget: crossing slots per image for "exact" (default: 16 per image row, 3,584 at 224 rows;
-      the Robotiq at 224 x 224 needed at most 1,376 over 256 random views). Rows whose
-      crossings overflow are filled (conservative); `render(..., return_overflow=True)` reports
-      the dropped count per image.
+    budget: crossing slots per image for "exact" (static); default `budget_per_row` x height,
+      rounded up to 256. 48 per row is >= 1.6x the most any embodiment needed over 27 views
+      (nominal camera +-1 cm / +-5 deg, g in {0, 0.5, 1}: Robotiq 15.4, hand 13.4, UMI 30.3,
+      YAM 14.7 crossings per row, measured with `calibrate_budget`). Rows whose crossings
+      overflow are filled (conservative, never a hole); `render(..., return_overflow=True)`
+      reports the dropped count per image, and `calibrate_budget` fits a tighter budget.
     znear: near clip plane in m (default: MuJoCo's `vis.map.znear * stat.extent`, so that we clip
       where MuJoCo's renderer clips). cull_back: skip back-facing triangles like MuJoCo's renderer.
     """
 
     def __init__(self, mj_model: mujoco.MjModel, geom_ids, body, *, mode: str = "exact",
-                 budget: int | None = None, budget_per_row: float = 16.0,
+                 budget: int | None = None, budget_per_row: float = 48.0,
                  znear: float | None = None, cull_back: bool = True, mjx_model: Any = None):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -221,7 +223,7 @@ class MaskRenderer:
         """Set `budget_per_row` to `safety` x the most crossings per row these views need.
 
         Crossings grow linearly with the image height for a fixed view, so a per-row budget
-        measured at one size carries over to others.
+        measured at one size carries over to others. Never below 16 per row.
         """
         saved = self.budget
         self.budget = 1  # everything but one crossing overflows: overflow + 1 = total
@@ -284,17 +286,14 @@ _CACHE: dict[tuple, tuple[Any, MaskRenderer]] = {}
 def mask_renderer(embodiment, mode: str = "exact", **kwargs) -> MaskRenderer:
     """The (cached) `MaskRenderer` of an embodiment's `ee_geoms` and wrist-camera body.
 
-    On first use the crossing budget is calibrated (`MaskRenderer.calibrate_budget`, safety 2)
-    on 27 views: the nominal wrist camera moved by up to +-1 cm / +-5 deg at openings 0, 0.5, 1,
-    at DROID's 180 x 320.
+    kwargs go to `MaskRenderer` (e.g. budget_per_row); call `calibrate_budget(*probe_views(emb),
+    180, 320)` on it for the tightest crossing budget (costs one extra compile).
     """
     key = (id(embodiment), mode, tuple(sorted(kwargs.items())))
     hit = _CACHE.get(key)
     if hit is None or hit[0] is not embodiment:
         r = MaskRenderer(embodiment.mj_model, embodiment.ee_geoms, embodiment.wrist_camera.body,
                          mode=mode, mjx_model=getattr(embodiment, "mjx_model", None), **kwargs)
-        if mode == "exact" and "budget" not in kwargs and hasattr(embodiment, "qpos"):
-            r.calibrate_budget(*probe_views(embodiment), 180, 320)
         _CACHE[key] = hit = (embodiment, r)
     return hit[1]
 
