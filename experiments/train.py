@@ -28,7 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import cloak_jax  # noqa: E402,F401  (CPU XLA flag before jax)
 import tyro  # noqa: E402
 
-from cloak_jax.train import TrainConfig, config_names, get_config, train  # noqa: E402
+from cloak_jax.train import CheckpointDirError, TrainConfig, config_names, get_config, train  # noqa: E402
 
 
 def split_config_arg(argv: list[str]) -> tuple[str, list[str]]:
@@ -54,7 +54,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     except ValueError as e:
         raise SystemExit(str(e)) from None
     config = tyro.cli(TrainConfig, default=base, args=rest, description=f"config {name!r} (experiments/configs)")
-    rows = train(config)
+    try:
+        rows = train(config)
+    except (CheckpointDirError, FileNotFoundError) as e:  # a clear refusal, not a traceback
+        raise SystemExit(f"error: {e}") from None
     last = rows[-1] if rows else {}
     vals = [(r["step"], r["val_loss"]) for r in rows if "val_loss" in r]
     print(f"done: {config.name} step {last.get('step')} loss {last.get('loss', float('nan')):.4f}; "
