@@ -7,6 +7,11 @@
     python experiments/train.py --config droid_cloak --dataset-dir ... --init-weights ...  # the paper's recipe
     python experiments/train.py --help --config debug_cloak          # every field (flag) and its default
 
+Multi-host: run the same command on every host with `--distributed` (auto-detects SLURM /
+Open MPI clusters) or `--distributed=host0:1234,N,i` (coordinator address, number of
+processes, this process's id): `jax.distributed.initialize` runs before anything else; the mesh
+then spans every host's devices and each host loads its own batch_size / N rows.
+
 Named configs are experiments/configs/<name>.toml (debug_/sim_/droid_ x cloak/noaug/overlap/
 nomask); a name typo names the closest one. Every TrainConfig field is a flag overriding the
 file. Writes into --checkpoint-dir (default out/train/<name>): orbax checkpoints, metrics.jsonl
@@ -40,11 +45,26 @@ def split_config_arg(argv: list[str]) -> tuple[str, list[str]]:
             name = next(it, None)
         elif a.startswith("--config="):
             name = a.split("=", 1)[1]
+        elif a == "--distributed" or a.startswith("--distributed="):
+            start_distributed(a.split("=", 1)[1] if "=" in a else "")
         else:
             rest.append(a)
     if not name:
         raise SystemExit(f"usage: train.py --config NAME [--field value ...]; configs: {config_names()}")
     return name, rest
+
+
+def start_distributed(spec: str) -> None:
+    """`jax.distributed.initialize()`: auto-detected ("") or "coordinator:port,num_processes,process_id"."""
+    import jax
+
+    if not spec:
+        jax.distributed.initialize()
+        return
+    parts = spec.split(",")
+    if len(parts) != 3:
+        raise SystemExit(f"--distributed={spec!r}: expected host:port,num_processes,process_id")
+    jax.distributed.initialize(coordinator_address=parts[0], num_processes=int(parts[1]), process_id=int(parts[2]))
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
