@@ -19,8 +19,10 @@ file. Writes into --checkpoint-dir (default out/train/<name>): orbax checkpoints
 at validation steps), loss.png. Refuses a dir with checkpoints unless --resume (continue) or
 --overwrite (start over), and refuses one written by another config.
 
-Expected (debug_cloak, 200 steps on a 2-core CPU): the synthetic fixture is generated once
-(~10-60 s), compile ~1 min, then ~0.3-0.5 s/step; validation loss falls (docs/benchmarks.md).
+Expected (debug_cloak, 200 steps, measured on a contended 2-core CPU): the synthetic fixture is
+generated once (~1 min), then 183 s for compile + 200 steps + 5 validations; validation loss
+2.62 (step 0) -> 2.00 (50) -> 1.91 (100) -> 1.96 (150) -> 2.03 (200), train loss 2.4 -> 0.64:
+the fixture has 3 train episodes, so the debug model overfits after ~100 steps.
 """
 
 from __future__ import annotations
