@@ -70,24 +70,29 @@ def _time(fn, repeats: int, min_s: float):
 
 
 def bench_ours(r: raster.MaskRenderer, q, T, K, size: int, repeats: int, min_s: float):
-    """(compile s, min s, median s) of one batched call of the jitted core."""
+    """(compile s, min s, median s) of one batch through the jitted core (chunks of
+    `r.max_batch` images for larger batches, as `MaskRenderer.render` runs them)."""
     n = q.shape[0]
-    args = (r.geometry, r.mjx_model, jnp.asarray(q, jnp.float32), jnp.asarray(T, jnp.float32),
-            jnp.asarray(K, jnp.float32), jnp.float32(r.znear))
+    c = min(n, r.max_batch)
+    assert n % c == 0, f"batch {n} must be a multiple of max_batch {c}"
     kw = dict(body_id=r.body_id, height=size, width=size, dilate_px=0, mode=r.mode,
-              budget=r.budget_for(size), cut_slots=r.cut_slots, cull_back=r.cull_back, cam_batched=True,
-              K_batched=False)
-    args = jax.device_put(args)
-    t0 = time.perf_counter()
-    masks, overflow = render_mod._render_batch(*args, **kw)
-    jax.block_until_ready(masks)
-    compile_s = time.perf_counter() - t0
-    assert int(jnp.max(overflow)) == 0, f"crossing budget overflow at batch {n}"
+              budget=r.budget_for(size), cut_slots=r.cut_slots, cull_back=r.cull_back,
+              cam_batched=True, K_batched=False)
+    fixed = jax.device_put((r.geometry, r.mjx_model))
+    chunks = [jax.device_put((jnp.asarray(q[i:i + c], jnp.float32),
+                              jnp.asarray(T[i:i + c], jnp.float32)))
+              for i in range(0, n, c)]
+    Kj, znear = jnp.asarray(K, jnp.float32), jnp.float32(r.znear)
 
     def call():
-        jax.block_until_ready(render_mod._render_batch(*args, **kw))
+        return [render_mod._render_batch(*fixed, qc, Tc, Kj, znear, **kw) for qc, Tc in chunks]
 
-    return (compile_s,) + _time(call, repeats, min_s)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(call())
+    compile_s = time.perf_counter() - t0
+    overflow = max(int(jnp.max(o[1])) for o in out)
+    assert overflow == 0, f"crossing budget overflow at batch {n}"
+    return (compile_s,) + _time(lambda: jax.block_until_ready(call()), repeats, min_s)
 
 
 def bench_mujoco(emb, q, T, K, size: int, full_scene: bool, frames: int):
@@ -114,6 +119,11 @@ def run_speed(args) -> dict:
     size = args.size
     K = np.asarray(letterbox_intrinsics(emb.wrist_camera.K(*SRC_HW), *SRC_HW, size, size))
     r = raster.mask_renderer(emb)
+    if args.calibrate:
+        r = raster.MaskRenderer(emb.mj_model, emb.ee_geoms, emb.wrist_camera.body,
+                                mjx_model=emb.mjx_model)
+        per_row = r.calibrate_budget(*raster.probe_views(emb), *SRC_HW)
+        print(f"# calibrated crossing budget: {per_row:.1f} per row")
     print(f"# {emb.name}: {r.mesh.num_triangles} mask triangles, {len(r.mesh.edge_verts)} edges; "
           f"budget {r.budget_for(size)} crossings at {size} rows; device {jax.devices()[0]}")
     out = {"embodiment": emb.name, "size": size, "device": str(jax.devices()[0]), "rows": []}
@@ -129,7 +139,8 @@ def run_speed(args) -> dict:
               f"{row['per_s']:,.0f} |", flush=True)
     if args.mujoco:
         q, T = _cases(emb, 64, seed=1)
-        for full, label in ((False, "MuJoCo seg, mask geoms only"), (True, "MuJoCo seg, full scene")):
+        for full, label in ((False, "MuJoCo seg, mask geoms only"),
+                            (True, "MuJoCo seg, full scene")):
             tmin, tmed = bench_mujoco(emb, q, T, K, size, full, args.frames)
             row = dict(what=label, batch=1, ms_min=1e3 * tmin, ms_med=1e3 * tmed, per_s=1 / tmin)
             out["rows"].append(row)
@@ -181,6 +192,8 @@ def main():
     p.add_argument("--repeats", type=int, default=5, help="speed: timed calls per batch (min)")
     p.add_argument("--min-time", type=float, default=2.0, help="speed: min seconds per batch")
     p.add_argument("--frames", type=int, default=60, help="speed: MuJoCo frames per scene")
+    p.add_argument("--calibrate", action="store_true",
+                   help="speed: fit the crossing budget to this embodiment (2x its max need)")
     p.add_argument("--no-mujoco", dest="mujoco", action="store_false",
                    help="speed: skip MuJoCo's renderer (e.g. no EGL on this machine)")
     p.add_argument("--samples", type=int, default=200, help="iou: samples per embodiment")

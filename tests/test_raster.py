@@ -79,7 +79,8 @@ def _rot(axis_angle: np.ndarray) -> np.ndarray:
 
 
 def _random_case(rng):
-    """qpos ~ (arm U[-1, 1] rad, slide U[-2, 2] cm, hinge U[-0.5, 0.5] rad); camera +-1 cm, +-5 deg."""
+    """qpos ~ (arm U[-1, 1] rad, slide U[-2, 2] cm, hinge U[-0.5, 0.5] rad); camera +-1 cm, +-5 deg
+    (U per axis)."""
     q = np.array([rng.uniform(-1, 1), rng.uniform(-0.02, 0.02), rng.uniform(-0.5, 0.5)])
     T = _T_hand_cam()
     T[:3, 3] += rng.uniform(-0.01, 0.01, 3)
@@ -146,6 +147,22 @@ def test_batched_equals_single_and_one_trace(ours):
         assert single.shape == (H, W)
         np.testing.assert_array_equal(single, batched[i, 0])
     assert render._render_batch._cache_size() - before <= 1  # one trace for all single calls
+
+
+def test_chunked_batches_equal_one_call(model, geom_ids):
+    """A batch above max_batch runs in padded chunks: same masks and overflow as one call."""
+    rng = np.random.default_rng(14)
+    cases = [_random_case(rng) for _ in range(5)]
+    qs, Ts = np.stack([c[0] for c in cases]), np.stack([c[1] for c in cases])
+    whole = raster.MaskRenderer(model, geom_ids, "hand")
+    chunked = raster.MaskRenderer(model, geom_ids, "hand", max_batch=2)
+    m1, o1 = whole.render(qs, Ts, K, H, W, return_overflow=True)
+    m2, o2 = chunked.render(qs, Ts, K, H, W, return_overflow=True)
+    assert m2.shape == (5, H, W) and o2.shape == (5,)
+    np.testing.assert_array_equal(np.asarray(m1), np.asarray(m2))
+    np.testing.assert_array_equal(np.asarray(o1), np.asarray(o2))
+    with pytest.raises(ValueError, match="max_batch"):
+        raster.MaskRenderer(model, geom_ids, "hand", max_batch=0)
 
 
 def test_only_gripper_joints_matter(ours):

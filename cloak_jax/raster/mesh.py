@@ -21,7 +21,8 @@ a patch; the kernel decides front/back once per patch (from that face) so an edg
 can never be a silhouette and is dropped from the silhouette candidates (`sil_*`). For a truly
 planar patch this is the per-face answer; for faces within ~1e-3 rad of their patch's plane it can
 differ only when the camera lies between the two planes, i.e. sees the face edge-on (a sliver far
-below a pixel). Franka + Robotiq: 23,697 edges -> 12,955 candidates, 15,798 faces -> 5,043 patches.
+below a pixel). Franka + Robotiq: 15,798 faces -> 5,497 patches, 23,697 edges -> 13,012
+candidates.
 
 Axis legend: v vertices, t triangles, e edges, m faces per edge, p patches, s silhouette
 candidate edges.

@@ -3,7 +3,8 @@
 The camera is rigid on the body `wrist_camera.body`, so only the pose of each mask geom *in that
 body's frame* matters: it depends on the gripper joints alone, never on the arm. We run MJX
 kinematics (`cloak_jax.kinematics.fk`) on the full qpos and take relative poses
-T_body_geom = T_world_body^-1 T_world_geom (the arm cancels), then T_cam_geom = T_ee_cam^-1 T_body_geom, and rasterize (`kernel.py`).
+T_body_geom = T_world_body^-1 T_world_geom (the arm cancels), then
+T_cam_geom = T_ee_cam^-1 T_body_geom, and rasterize (`winding.py`; `kernel.py` for "spans").
 
 Host wrapper + jitted core: `MaskRenderer` resolves names, prepares meshes once (`mesh.py`) and
 validates inputs in numpy; `_render_batch` is the jitted core and the one place that batches.
@@ -175,11 +176,14 @@ class MaskRenderer:
       reports the dropped count per image, and `calibrate_budget` fits a tighter budget.
     znear: near clip plane in m (default: MuJoCo's `vis.map.znear * stat.extent`, so that we clip
       where MuJoCo's renderer clips). cull_back: skip back-facing triangles like MuJoCo's renderer.
+    max_batch: larger batches run in chunks of this many images (bounds device memory: the
+      Robotiq's per-image intermediates are ~2 MB at 224 x 224).
     """
 
     def __init__(self, mj_model: mujoco.MjModel, geom_ids, body, *, mode: str = "exact",
                  budget: int | None = None, budget_per_row: float = 48.0,
-                 znear: float | None = None, cull_back: bool = True, mjx_model: Any = None):
+                 znear: float | None = None, cull_back: bool = True, mjx_model: Any = None,
+                 max_batch: int = 4096):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if mode == "exact" and not cull_back:
@@ -193,6 +197,9 @@ class MaskRenderer:
         self.znear = float(mj_model.vis.map.znear * mj_model.stat.extent if znear is None
                            else znear)
         self.cull_back = bool(cull_back)
+        if int(max_batch) < 1:
+            raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+        self.max_batch = int(max_batch)
         msh = self.mesh
         # Faces cut by the near plane handled per image on the compact path (winding.py);
         # Franka + Robotiq: ~155 at the nominal camera, 1,024 slots.
@@ -267,15 +274,30 @@ class MaskRenderer:
             check_intrinsics(np.asarray(K), height, width)
         n = int(np.prod(batch)) if batch else 1
         cam_b, K_b = T_ee_cam.ndim > 2, K.ndim > 2
-        budget = self.budget_for(height)
-        masks, overflow = _render_batch(
-            self.geometry, self.mjx_model, qpos.reshape(n, nq).astype(jnp.float32),
-            (T_ee_cam.reshape(n, 4, 4) if cam_b else T_ee_cam).astype(jnp.float32),
-            (K.reshape(n, 3, 3) if K_b else K).astype(jnp.float32),
-            jnp.float32(self.znear), body_id=self.body_id, height=height, width=width,
-            dilate_px=dilate_px, mode=self.mode, budget=budget, cut_slots=self.cut_slots,
-            cull_back=self.cull_back,
-            cam_batched=cam_b, K_batched=K_b)
+        qpos = qpos.reshape(n, nq).astype(jnp.float32)
+        T_ee_cam = (T_ee_cam.reshape(n, 4, 4) if cam_b else T_ee_cam).astype(jnp.float32)
+        K = (K.reshape(n, 3, 3) if K_b else K).astype(jnp.float32)
+        core = functools.partial(
+            _render_batch, self.geometry, self.mjx_model, body_id=self.body_id, height=height,
+            width=width, dilate_px=dilate_px, mode=self.mode, budget=self.budget_for(height),
+            cut_slots=self.cut_slots, cull_back=self.cull_back, cam_batched=cam_b,
+            K_batched=K_b)
+        znear = jnp.float32(self.znear)
+        # Batches above max_batch run in equal chunks (the last one padded): one compile, and
+        # the kernel's intermediates ([candidate edges, batch] arrays) stay bounded.
+        c = min(n, self.max_batch)
+        outs = []
+        for i in range(0, n, c):
+            pick = lambda x, batched: x[i:i + c] if batched else x
+            q_c, T_c, K_c = pick(qpos, True), pick(T_ee_cam, cam_b), pick(K, K_b)
+            pad = c - q_c.shape[0]
+            if pad:
+                grow = lambda x, batched: (jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)])
+                                           if batched else x)
+                q_c, T_c, K_c = grow(q_c, True), grow(T_c, cam_b), grow(K_c, K_b)
+            outs.append(core(q_c, T_c, K_c, znear))
+        masks = jnp.concatenate([o[0] for o in outs])[:n] if len(outs) > 1 else outs[0][0]
+        overflow = jnp.concatenate([o[1] for o in outs])[:n] if len(outs) > 1 else outs[0][1]
         masks = masks.reshape(batch + (height, width))
         return (masks, overflow.reshape(batch)) if return_overflow else masks
 

@@ -158,7 +158,8 @@ def winding_masks(
         fin = [take(v_in, fv[..., k]) for k in range(3)]
         leave = [fin[k] & ~fin[(k + 1) % 3] for k in range(3)]
         enter = [~fin[k] & fin[(k + 1) % 3] for k in range(3)]
-        cut_on = (face_ok & take(front, topo.face_patch[face_idx]) & (leave[0] | leave[1] | leave[2])
+        cut_on = (face_ok & take(front, topo.face_patch[face_idx])
+                  & (leave[0] | leave[1] | leave[2])
                   & (enter[0] | enter[1] | enter[2]))
 
         def pick(flags, vals):  # the value of the (single) flagged edge of each face
