@@ -2,7 +2,8 @@
 
     # speed, source gripper, 224 x 224 letterboxed DROID camera, batches 1 / 64 / 1024:
     MUJOCO_GL=egl python experiments/bench_raster.py --what speed
-    # the same on a GPU (unchanged; add --no-mujoco if MuJoCo's EGL renderer is unavailable):
+    # the same on a GPU (unchanged; add --no-mujoco if MuJoCo's EGL renderer is unavailable;
+    # batches run as jitted calls of up to 4096 images, `MaskRenderer.max_batch`):
     MUJOCO_GL=egl python experiments/bench_raster.py --what speed --batches 1 64 1024 16384
     # exactness: >= 200 random openings and camera perturbations per embodiment:
     MUJOCO_GL=egl python experiments/bench_raster.py --what iou --samples 200
@@ -10,8 +11,8 @@
 Speed: `render_mask`'s jitted core (`cloak_jax.raster.render._render_batch`: MJX FK + transform +
 rasterization, states and cameras batched) on the DROID wrist camera letterboxed to 224 x 224
 (intrinsics from `letterbox_intrinsics`), gripper g ~ U[0, 1], camera moved by +-1 cm / +-5 deg.
-Compile time is reported separately; timings are the min and median over repeats of one call,
-each ended by `block_until_ready`. Side by side, in the same run: `mujoco.Renderer` with
+Compile time is reported separately; timings are the min and median over repeats of one batch
+(jitted calls of `max_batch` images: 8 on CPU, 4096 on GPU), each ended by `block_until_ready`. Side by side, in the same run: `mujoco.Renderer` with
 segmentation on, per frame (mj_kinematics + update_scene + render + readback), (a) with the arm
 and other non-mask geoms hidden, as `MujocoMaskRenderer` renders the reference masks, and
 (b) the full embodiment scene, as anchors.md measured it.
@@ -124,6 +125,8 @@ def run_speed(args) -> dict:
                                 mjx_model=emb.mjx_model)
         per_row = r.calibrate_budget(*raster.probe_views(emb), *SRC_HW)
         print(f"# calibrated crossing budget: {per_row:.1f} per row")
+    if args.max_batch:
+        r.max_batch = args.max_batch
     print(f"# {emb.name}: {r.mesh.num_triangles} mask triangles, {len(r.mesh.edge_verts)} edges; "
           f"budget {r.budget_for(size)} crossings at {size} rows; device {jax.devices()[0]}")
     out = {"embodiment": emb.name, "size": size, "device": str(jax.devices()[0]), "rows": []}
@@ -192,6 +195,8 @@ def main():
     p.add_argument("--repeats", type=int, default=5, help="speed: timed calls per batch (min)")
     p.add_argument("--min-time", type=float, default=2.0, help="speed: min seconds per batch")
     p.add_argument("--frames", type=int, default=60, help="speed: MuJoCo frames per scene")
+    p.add_argument("--max-batch", type=int, default=None,
+                   help="speed: images per jitted call (larger batches run in chunks)")
     p.add_argument("--calibrate", action="store_true",
                    help="speed: fit the crossing budget to this embodiment (2x its max need)")
     p.add_argument("--no-mujoco", dest="mujoco", action="store_false",

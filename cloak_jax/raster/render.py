@@ -176,14 +176,17 @@ class MaskRenderer:
       reports the dropped count per image, and `calibrate_budget` fits a tighter budget.
     znear: near clip plane in m (default: MuJoCo's `vis.map.znear * stat.extent`, so that we clip
       where MuJoCo's renderer clips). cull_back: skip back-facing triangles like MuJoCo's renderer.
-    max_batch: larger batches run in chunks of this many images (bounds device memory: the
-      Robotiq's per-image intermediates are ~2 MB at 224 x 224).
+    max_batch: larger batches run in chunks of this many images, one jitted call each. Default
+      4096 on GPU (bounds device memory: a few MB of intermediates per image at 224 x 224) and
+      8 on CPU, where chunks that stay in cache are faster than one big call (Franka + Robotiq
+      at 224 x 224, batch 64 on the 2-core machine: 1.7 ms per mask in chunks of 8, 4.5 ms as
+      one call).
     """
 
     def __init__(self, mj_model: mujoco.MjModel, geom_ids, body, *, mode: str = "exact",
                  budget: int | None = None, budget_per_row: float = 48.0,
                  znear: float | None = None, cull_back: bool = True, mjx_model: Any = None,
-                 max_batch: int = 4096):
+                 max_batch: int | None = None):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if mode == "exact" and not cull_back:
@@ -197,6 +200,8 @@ class MaskRenderer:
         self.znear = float(mj_model.vis.map.znear * mj_model.stat.extent if znear is None
                            else znear)
         self.cull_back = bool(cull_back)
+        if max_batch is None:
+            max_batch = 8 if jax.default_backend() == "cpu" else 4096
         if int(max_batch) < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
         self.max_batch = int(max_batch)
