@@ -1,0 +1,416 @@
+"""Tip-pose retargeting between embodiments (paper §4.3 and supplement "IK Details").
+
+- `src2trg(source, target, q_src_chunk, q_trg_now)`: every action of a chunk goes source qpos
+  -> FK -> two tip poses -> IK on the target's two tips (`cloak_jax.ik`) -> the end-effector part
+  overwritten from the model's gripper output g_hat.  [*b, H, nq_src] -> [*b, H, nq_trg]
+- `trg2src(target, source, q_trg, q_src_prev)`: the observed target state goes target qpos -> FK
+  -> tip positions -> IK on the source's two tips (position only), its gripper set analytically
+  from the distance between the target's tips.  [*b, nq_trg] -> [*b, nq_src]
+- `tip_residuals(a, q_a, b, q_b)`: how far b's tips are from a's (m) and from a's aligned tip
+  orientations (rad), for either direction.
+
+Task weights are the paper's table (`SRC2TRG`, `TRG2SRC`, Mink costs, unsquared):
+  src2trg: tips position 1.0 / orientation 0.05; wrist orientation 0.1; damping 1.0 arm, 0.1
+           end-effector; posture 1e-2 arm, 0 end-effector (target: the warm start);
+           lm_damping 1.0 on every frame task.
+  trg2src: tips position 1.0, orientation 0; wrist orientation 0.1; damping 1.0 arm, 1e3
+           gripper; posture 1e-2 on every DOF (target: the warm start, gripper at its new g).
+
+Conventions (flagged: they are choices the paper leaves open; each has an option):
+- **Orientations go through the grasp frame.** Each robot's tip frames are its own (the
+  Robotiq's right pad is flipped, the hand's fingertip frames point anywhere, the YAM's jaws
+  open along its flange x), so every embodiment gets a grasp frame C(g) from its two tips (y
+  along the tip line, z the approach; `Side`). b's flange is asked for the orientation that puts
+  its grasp frame on a's: R_b_ee* = R_a_ee C_a(g_a) C_b(g_b)^T; b's tips for R_b_ee* R_ee_tip(g_b);
+  the wrist regularizer pulls b's flange to R_b_ee* too (``wrist="matched"``), so tip positions,
+  tip orientations and regularizer agree and a reachable target has a zero-residual solution.
+  ``wrist="initial"`` anchors the wrist to its orientation at the warm start instead (the
+  paper's wording; it costs ~1 cm of tip error per 30 deg the wrist turns, measured).
+- **Fingers are set from g_hat, then the arm solves** (``fingers="set"``, default): the finger
+  DOFs are pinned (their limits collapse to the set value) so the arm places the tips of the
+  hand/gripper as it will be commanded. ``fingers="free"`` is the paper's literal order (the
+  fingers are IK DOFs, then overwritten), which leaves the tips off by up to ~1.5 cm whenever the
+  solver used finger motion that g cannot reproduce (measured on the UMI: asymmetric fingers).
+- **g_hat -> end-effector** (``grip="width"``, default): the source jaw width at g_hat (distance
+  between its tips) -> the target's g with that width, through the target's own opening mapping
+  (`Embodiment.qpos`; for the hand: linear interpolation between its open and closed
+  configurations). trg2src inverts the source's width(g) the same way (the paper's analytic
+  gripper opening), so the directions are consistent. Widths outside a range clip to it.
+  ``grip="g"`` passes g_hat through unchanged.
+- **Warm start** (``chain=True``, default): step h of a chunk starts from step h-1's solution
+  (step 0 from q_trg_now) under `lax.scan`; ``chain=False`` solves all steps from q_trg_now in
+  parallel (vmapped over the chunk). Any batch of chunks is vmapped.
+
+Everything inside is jitted once per (source, target, direction, options): host wrappers here
+validate concrete input (two tips, joint dimensions, NaN) and build the `Plan` tables.
+Shapes: ``*b`` batch of chunks, ``H`` chunk length, ``nq_s``/``nq_t`` source/target qpos.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from jaxtyping import Array, Float
+
+from cloak_jax import ik
+from cloak_jax.robots import Embodiment
+
+__all__ = ["Weights", "SRC2TRG", "TRG2SRC", "src2trg", "trg2src", "tip_residuals", "TipResiduals", "plan"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Weights:
+    """Mink task costs of one retargeting direction (the paper's supplement table)."""
+
+    tip_pos: float  # FrameTask position cost of each of the two tips
+    tip_ori: float  # FrameTask orientation cost of each tip
+    wrist_ori: float  # orientation-only FrameTask on the flange, (target: see `wrist` option)
+    lm_damping: float  # Levenberg-Marquardt damping of every FrameTask (Mink's definition)
+    damping_arm: float  # DampingTask cost on arm DOFs
+    damping_ee: float  # DampingTask cost on end-effector (finger) DOFs
+    posture_arm: float  # PostureTask cost on arm DOFs
+    posture_ee: float  # PostureTask cost on end-effector DOFs
+    n_iters: int = 60  # LM iterations per solve (fixed budget; see docs/benchmarks.md)
+
+
+SRC2TRG = Weights(tip_pos=1.0, tip_ori=0.05, wrist_ori=0.1, lm_damping=1.0, damping_arm=1.0, damping_ee=0.1, posture_arm=1e-2, posture_ee=0.0)
+TRG2SRC = Weights(tip_pos=1.0, tip_ori=0.0, wrist_ori=0.1, lm_damping=1.0, damping_arm=1.0, damping_ee=1e3, posture_arm=1e-2, posture_ee=1e-2)
+
+_N_WIDTH = 129  # samples of each gripper's width(g) table
+
+
+# ----------------------------------------------------------------------------- host-side tables
+
+
+class Side(NamedTuple):
+    """One embodiment's arrays for retargeting (frames: tip_left, tip_right, flange).
+
+    Tables over g (``G`` samples): the opening mapping width(g) and the *grasp frame* C(g) in the
+    flange frame: y from the right tip to the left tip, z the approach (flange origin -> tip
+    midpoint, orthogonal to y), x = y cross z. Below 1 cm of width (tips nearly touching, y
+    undefined) the frame of the last wider sample is kept.
+    """
+
+    kin: ik.Kin
+    g_grid: Float[Array, " G"]  # g samples, ascending in [0, 1]
+    width: Float[Array, " G"]  # tip distance (m) at each g
+    C_ee_grasp: Float[Array, "G 3 3"]  # grasp frame in the flange frame at each g
+    R_ee_tip: Float[Array, "G 2 3 3"]  # tip rotations in the flange frame at each g
+    ee_dofs: Float[Array, " nv"]  # 1 on end-effector (finger) DOFs, 0 on arm DOFs
+    g_a: Float[Array, " nq"]  # gripper_q(0) on linear finger joints (0 elsewhere)
+    g_b: Float[Array, " nq"]  # gripper_q(1) - gripper_q(0) there (0 elsewhere): q = a + g b
+
+
+_MIN_GRASP_WIDTH = 0.01  # m; below it the tip line is too short to define the grasp frame
+
+
+def _check_two_tips(emb: Embodiment) -> None:
+    tips = tuple(getattr(emb, "tip_sites", ()))
+    m = emb.mj_model
+    missing = [s for s in tips if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, s) < 0]
+    if len(tips) != 2 or missing:
+        raise ValueError(
+            f"{emb.name}: retargeting needs exactly two tip sites (left, right as seen in the wrist "
+            f"image); got tip_sites={tips}{', missing in the model: ' + str(missing) if missing else ''}. "
+            f"Add a [tips] section with left and right to its robots/*.toml"
+        )
+
+
+@functools.lru_cache(maxsize=None)
+def side(emb: Embodiment) -> Side:
+    """Build (once per embodiment) the tables `src2trg`/`trg2src` need."""
+    _check_two_tips(emb)
+    m = emb.mj_model
+    frames = [("site", emb.tip_sites[0]), ("site", emb.tip_sites[1]), ("body", emb.ee_body)]
+    kn = ik.kin(m, frames)
+    d = mujoco.MjData(m)
+    tips = [m.site(s).id for s in emb.tip_sites]
+    ee = m.body(emb.ee_body).id
+    g_grid = np.linspace(0.0, 1.0, _N_WIDTH)
+    width = np.zeros_like(g_grid)
+    C = np.zeros((len(g_grid), 3, 3))
+    R_ee_tip = np.zeros((len(g_grid), 2, 3, 3))
+    for i, g in enumerate(g_grid):
+        d.qpos[:] = np.asarray(emb.qpos(emb.arm_home(), g), np.float64)
+        mujoco.mj_kinematics(m, d)
+        R_ee, p_ee = d.xmat[ee].reshape(3, 3), d.xpos[ee]
+        p = np.stack([R_ee.T @ (d.site_xpos[t] - p_ee) for t in tips])  # tips in the flange frame
+        R_ee_tip[i] = [R_ee.T @ d.site_xmat[t].reshape(3, 3) for t in tips]
+        width[i] = np.linalg.norm(p[0] - p[1])
+        if width[i] < _MIN_GRASP_WIDTH and i > 0:
+            C[i] = C[i - 1]
+            continue
+        y = (p[0] - p[1]) / width[i]
+        z = 0.5 * (p[0] + p[1])
+        z = z - (z @ y) * y
+        z /= np.linalg.norm(z)
+        C[i] = np.stack([np.cross(y, z), y, z], axis=1)
+    if not np.all(np.diff(width) < 0):
+        raise ValueError(f"{emb.name}: the tip distance must fall strictly as g goes 0 -> 1 (open -> closed); check [gripper]")
+    nq = m.nq
+    ee_dofs = np.ones(m.nv)
+    ee_dofs[emb.arm_qadr] = 0.0  # hinge/slide only (ik.kin checks), so qpos address == dof address
+    a = np.asarray(emb.gripper_q(0.0), np.float64)
+    b = np.asarray(emb.gripper_q(1.0), np.float64) - a
+    linear = np.abs(np.asarray(emb.gripper_q(0.5), np.float64) - (a + 0.5 * b)) < 1e-9
+    g_a, g_b = np.zeros(nq), np.zeros(nq)
+    g_a[emb.gripper_qadr[linear]] = a[linear]
+    g_b[emb.gripper_qadr[linear]] = b[linear]
+    if not np.any(np.abs(g_b) > 0):
+        raise ValueError(f"{emb.name}: no finger joint is linear in g, so g cannot be read back from qpos")
+    return Side(kn, g_grid, width, C, R_ee_tip, ee_dofs, g_a, g_b)
+
+
+def _params(emb: Embodiment, w: Weights) -> ik.Params:
+    s = side(emb)
+    fc = np.array([[w.tip_pos] * 3 + [w.tip_ori] * 3] * 2 + [[0.0] * 3 + [w.wrist_ori] * 3])
+    ee = s.ee_dofs
+    return ik.params(
+        3,
+        emb.mj_model.nv,
+        fc,
+        w.lm_damping,
+        posture_cost=np.where(ee > 0, w.posture_ee, w.posture_arm),
+        damping_cost=np.where(ee > 0, w.damping_ee, w.damping_arm),
+    )
+
+
+class Plan(NamedTuple):
+    """Arrays of one direction a -> b: the two sides and b's IK weights."""
+
+    a: Side
+    b: Side
+    params: ik.Params
+
+
+def plan(a: Embodiment, b: Embodiment, weights: Weights) -> Plan:
+    """Tables for retargeting a's tips onto b with `weights` (host; cheap after the first call)."""
+    return Plan(side(a), side(b), _params(b, weights))
+
+
+# ----------------------------------------------------------------------------- pure kernels
+
+
+def g_of_q(s: Side, q: Float[Array, " nq"]) -> Float[Array, ""]:
+    """The gripper scalar g in [0, 1] that qpos q carries (least squares over linear finger joints)."""
+    return jnp.clip(jnp.sum((q - s.g_a) * s.g_b) / jnp.sum(s.g_b**2), 0.0, 1.0)
+
+
+def width_of_g(s: Side, g):
+    return jnp.interp(g, s.g_grid, s.width)
+
+
+def g_of_width(s: Side, width):
+    """Inverse of the opening mapping (width falls with g; outside its range it clips)."""
+    return jnp.interp(width, s.width[::-1], s.g_grid[::-1])
+
+
+def _at(s: Side, g):
+    """Index of the table sample nearest g."""
+    return jnp.round(jnp.clip(g, 0.0, 1.0) * (s.g_grid.shape[0] - 1)).astype(jnp.int32)
+
+
+def tip_targets(pl: Plan, fa: ik.Frames, g_a, g_b) -> tuple[Float[Array, "3 3"], Float[Array, "3 3 3"]]:
+    """Targets for b's frames (tip_left, tip_right, flange) from a's frames at gripper g_a.
+
+    Positions: a's tip positions (the flange row is a placeholder: its position cost is 0).
+    Rotations: b's tips and flange as they sit when b's grasp frame (at g_b) has a's grasp
+    frame's orientation (at g_a).
+    """
+    R_grasp = fa.rot[2] @ pl.a.C_ee_grasp[_at(pl.a, g_a)]
+    R_ee = R_grasp @ pl.b.C_ee_grasp[_at(pl.b, g_b)].T
+    rot = jnp.concatenate([jnp.einsum("ij,tjk->tik", R_ee, pl.b.R_ee_tip[_at(pl.b, g_b)]), R_ee[None]], axis=0)
+    return fa.pos, rot
+
+
+def _solve_one(ma, mb, pl: Plan, q_a, q_b0, g_b, n_iters: int, wrist: str, fingers: str):
+    """IK of b's tips onto a's tips at q_a, from q_b0 (also the posture target); b's qpos.
+
+    fingers="set": b's finger DOFs are pinned at q_b0's values (their limits collapse to that
+    value, so the exact box step never moves them) and only the arm solves.
+    """
+    pos, rot = tip_targets(pl, ik.frames(ma, pl.a.kin, q_a), g_of_q(pl.a, q_a), g_b)
+    if wrist == "initial":  # the wrist regularizer keeps b's starting wrist orientation instead
+        rot = rot.at[2].set(ik.frames(mb, pl.b.kin, q_b0).rot[2])
+    kn = pl.b.kin
+    if fingers == "set":
+        pin = pl.b.ee_dofs > 0
+        kn = kn._replace(q_lo=jnp.where(pin, q_b0, kn.q_lo), q_hi=jnp.where(pin, q_b0, kn.q_hi))
+    t = ik.Targets(pos=pos, rot=rot, q_posture=q_b0)
+    return ik.solve(mb, kn, pl.params, t, q_b0, n_iters=n_iters)
+
+
+def _set_gripper(emb: Embodiment, q, g):
+    """Overwrite q's fingers from g through `emb`'s own mapping (arm joints kept)."""
+    arm = q[jnp.asarray(emb.arm_qadr)]
+    return emb.qpos(arm, g).astype(q.dtype)
+
+
+# ----------------------------------------------------------------------------- jitted cores
+
+
+@functools.partial(jax.jit, static_argnames=("src", "trg", "n_iters", "grip", "chain", "wrist", "fingers"))
+def _src2trg_core(ms, mt, pl: Plan, q_src_chunk, q_trg_now, *, src, trg, n_iters, grip, chain, wrist, fingers):
+    """[H, nq_s], [nq_t] -> [H, nq_t] for one chunk."""
+    g_hat = jax.vmap(lambda q: g_of_q(pl.a, q))(q_src_chunk)  # (H,)
+    g_trg = g_of_width(pl.b, width_of_g(pl.a, g_hat)) if grip == "width" else g_hat
+
+    def solve(q_a, q_b0, g):
+        if fingers == "set":
+            q_b0 = _set_gripper(trg, q_b0, g)
+        return _set_gripper(trg, _solve_one(ms, mt, pl, q_a, q_b0, g, n_iters, wrist, fingers), g)
+
+    if chain:  # each step warm-starts from the previous step's solution
+
+        def body(q_prev, x):
+            q = solve(*x[:1], q_prev, x[1])
+            return q, q
+
+        return jax.lax.scan(body, q_trg_now, (q_src_chunk, g_trg))[1]
+    return jax.vmap(solve, in_axes=(0, None, 0))(q_src_chunk, q_trg_now, g_trg)
+
+
+@functools.partial(jax.jit, static_argnames=("src", "trg", "n_iters", "grip", "wrist", "fingers"))
+def _trg2src_core(mt, ms, pl: Plan, q_trg, q_src_prev, *, src, trg, n_iters, grip, wrist, fingers):
+    """[nq_t], [nq_s] -> [nq_s]; here plan a = target (tips measured), b = source (solved)."""
+    g_t = g_of_q(pl.a, q_trg)
+    g_src = g_of_width(pl.b, width_of_g(pl.a, g_t)) if grip == "width" else g_t
+    q0 = _set_gripper(src, q_src_prev, g_src)  # gripper at its analytic opening from the start
+    return _set_gripper(src, _solve_one(mt, ms, pl, q_trg, q0, g_src, n_iters, wrist, fingers), g_src)
+
+
+# ----------------------------------------------------------------------------- host wrappers
+
+
+def _dtype():
+    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+
+
+def _check(emb: Embodiment, q, what: str, lead: str) -> np.ndarray:
+    q = np.asarray(q)
+    if q.ndim == 0 or q.shape[-1] != emb.nq:
+        raise ValueError(
+            f"{what}: expected {lead}{emb.nq}] qpos of {emb.name} ({len(emb.arm_joints)} arm + "
+            f"{len(emb.gripper_joints)} finger joints, built by Embodiment.qpos), got shape {q.shape}"
+        )
+    if not np.all(np.isfinite(q)):
+        raise ValueError(f"{what}: contains NaN or inf at indices {np.argwhere(~np.isfinite(q))[:3].tolist()}; pass finite joint values")
+    return q
+
+
+def _options(grip: str, wrist: str, fingers: str) -> None:
+    if fingers not in ("set", "free"):
+        raise ValueError(f"fingers must be 'set' (fingers from g, arm-only IK) or 'free' (fingers solved, then overwritten), got {fingers!r}")
+    if grip not in ("width", "g"):
+        raise ValueError(f"grip must be 'width' (match jaw widths) or 'g' (pass g_hat through), got {grip!r}")
+    if wrist not in ("matched", "initial"):
+        raise ValueError(f"wrist must be 'matched' (the other robot's aligned wrist) or 'initial' (the start's), got {wrist!r}")
+
+
+def _common(source: Embodiment, target: Embodiment):
+    for e in (source, target):
+        if not isinstance(e, Embodiment):
+            raise TypeError(f"expected an Embodiment (cloak_jax.robots.load(name)), got {type(e).__name__}")
+        _check_two_tips(e)
+
+
+def src2trg(
+    source: Embodiment,
+    target: Embodiment,
+    q_src_chunk: Float[Array, "*b H nq_s"],
+    q_trg_now: Float[Array, "*b nq_t"],
+    *,
+    weights: Weights = SRC2TRG,
+    grip: str = "width",
+    chain: bool = True,
+    wrist: str = "matched",
+    fingers: str = "set",
+) -> Float[Array, "*b H nq_t"]:
+    """Retarget a chunk of source actions (full qpos) onto the target, from its current qpos.
+
+    Options (module docstring): grip "width" | "g", chain, wrist "matched" | "initial",
+    fingers "set" | "free"; `weights.n_iters` LM iterations per step. Leading batch `*b` of
+    chunks is vmapped. Joint limits hold on every returned qpos; unreachable tips give the
+    best-effort solution (see `tip_residuals`), never NaN.
+    """
+    _common(source, target)
+    _options(grip, wrist, fingers)
+    qs = _check(source, q_src_chunk, "src2trg q_src_chunk", "[*b, H, ")
+    qt = _check(target, q_trg_now, "src2trg q_trg_now", "[*b, ")
+    if qs.ndim < 2:
+        raise ValueError(f"src2trg q_src_chunk: expected [*b, H, {source.nq}] (a chunk of H steps), got shape {qs.shape}")
+    if qs.shape[:-2] != qt.shape[:-1]:
+        raise ValueError(f"src2trg: batch shapes differ: q_src_chunk {qs.shape} vs q_trg_now {qt.shape}")
+    batch, H = qs.shape[:-2], qs.shape[-2]
+    dt = _dtype()
+    pl = ik.cast(plan(source, target, weights), dt)
+    core = functools.partial(
+        _src2trg_core, src=source, trg=target, n_iters=weights.n_iters, grip=grip, chain=bool(chain), wrist=wrist, fingers=fingers
+    )
+    f = jax.vmap(lambda a, b: core(source.mjx_model, target.mjx_model, pl, a, b))
+    out = f(jnp.asarray(qs.reshape((-1, H, source.nq)), dt), jnp.asarray(qt.reshape((-1, target.nq)), dt))
+    return out.reshape(batch + (H, target.nq))
+
+
+def trg2src(
+    target: Embodiment,
+    source: Embodiment,
+    q_trg: Float[Array, "*b nq_t"],
+    q_src_prev: Float[Array, "*b nq_s"],
+    *,
+    weights: Weights = TRG2SRC,
+    grip: str = "width",
+    wrist: str = "matched",
+    fingers: str = "set",
+) -> Float[Array, "*b nq_s"]:
+    """The source qpos whose tips sit at the target's tips (the policy's state input)."""
+    _common(source, target)
+    _options(grip, wrist, fingers)
+    qt = _check(target, q_trg, "trg2src q_trg", "[*b, ")
+    qs = _check(source, q_src_prev, "trg2src q_src_prev", "[*b, ")
+    if qs.shape[:-1] != qt.shape[:-1]:
+        raise ValueError(f"trg2src: batch shapes differ: q_trg {qt.shape} vs q_src_prev {qs.shape}")
+    batch = qt.shape[:-1]
+    dt = _dtype()
+    pl = ik.cast(plan(target, source, weights), dt)
+    core = functools.partial(_trg2src_core, src=source, trg=target, n_iters=weights.n_iters, grip=grip, wrist=wrist, fingers=fingers)
+    f = jax.vmap(lambda a, b: core(target.mjx_model, source.mjx_model, pl, a, b))
+    out = f(jnp.asarray(qt.reshape((-1, target.nq)), dt), jnp.asarray(qs.reshape((-1, source.nq)), dt))
+    return out.reshape(batch + (source.nq,))
+
+
+class TipResiduals(NamedTuple):
+    pos: Float[Array, "*b 2"]  # |p_b_tip - p_a_tip| per tip (m), left then right
+    rot: Float[Array, "*b 2"]  # geodesic angle to the aligned tip orientation (rad)
+
+
+@jax.jit
+def _residuals_core(ma, mb, pl: Plan, q_a, q_b):
+    def one(qa, qb):
+        pos, rot = tip_targets(pl, ik.frames(ma, pl.a.kin, qa), g_of_q(pl.a, qa), g_of_q(pl.b, qb))
+        fb = ik.frames(mb, pl.b.kin, qb)
+        dp = jnp.linalg.norm(fb.pos[:2] - pos[:2], axis=-1)
+        dr = jnp.linalg.norm(jax.vmap(lambda R, Rt: ik.so3_log(R.T @ Rt))(fb.rot[:2], rot[:2]), axis=-1)
+        return TipResiduals(dp, dr)
+
+    return jax.vmap(one)(q_a, q_b)
+
+
+def tip_residuals(a: Embodiment, q_a: Float[Array, "*b nq_a"], b: Embodiment, q_b: Float[Array, "*b nq_b"]) -> TipResiduals:
+    """Tip errors of b at q_b against a's tips at q_a (either direction; batch shapes must match)."""
+    _common(a, b)
+    qa = _check(a, q_a, "tip_residuals q_a", "[*b, ")
+    qb = _check(b, q_b, "tip_residuals q_b", "[*b, ")
+    if qa.shape[:-1] != qb.shape[:-1]:
+        raise ValueError(f"tip_residuals: batch shapes differ: {qa.shape} vs {qb.shape}")
+    dt = _dtype()
+    pl = ik.cast(plan(a, b, SRC2TRG), dt)
+    batch = qa.shape[:-1]
+    r = _residuals_core(a.mjx_model, b.mjx_model, pl, jnp.asarray(qa.reshape(-1, a.nq), dt), jnp.asarray(qb.reshape(-1, b.nq), dt))
+    return TipResiduals(*(x.reshape(batch + (2,)) for x in r))
