@@ -56,10 +56,24 @@ def nelder_mead_batch(
     xatol: float = 1e-4,
     fatol: float = 1e-6,
     adaptive: bool = False,
+    f_at: Callable[[Float[Array, "M n"], Int[Array, " M"]], Float[Array, " M"]] | None = None,
+    shrink_capacity: float = 1.0,
 ) -> NMResult:
-    """Minimise B independent problems at once; `f` maps [B, n] points to [B] values (pure)."""
+    """Minimise B independent problems at once; `f` maps [B, n] points to [B] values (pure).
+
+    Shrink compaction (for large batches): the lock-step batch evaluates a shrink for every
+    problem whenever any problem shrinks, which in a batch of thousands is nearly every
+    iteration (n extra evaluations of the whole batch). Given `f_at(x [M, n], idx [M]) -> [M]`
+    (problem idx[m] evaluated at x[m]) and `shrink_capacity` < 1, an iteration shrinks at most
+    ceil(shrink_capacity * B) problems, evaluating only theirs; a problem beyond the capacity
+    keeps its simplex, repeats the same (deterministic) step next iteration and shrinks then.
+    Results are the standard method's, possibly some iterations later.
+    """
     x0 = jnp.asarray(x0)
     B, n = x0.shape
+    if not 0.0 < shrink_capacity <= 1.0:
+        raise ValueError(f"shrink_capacity must be in (0, 1], got {shrink_capacity}")
+    cap = B if (f_at is None or shrink_capacity >= 1.0) else max(1, int(-(-shrink_capacity * B // 1)))
     alpha, gamma, rho, sigma = coefficients(n, adaptive)
     step = jnp.broadcast_to(jnp.asarray(step, x0.dtype), (n,))
     simplex = jnp.concatenate([x0[:, None, :], x0[:, None, :] + jnp.diag(step)[None]], axis=1)  # B n+1 n
@@ -113,7 +127,22 @@ def nelder_mead_batch(
             fs = jnp.where(shrink[:, None], fs.at[:, 1:].set(f_shrunk), fs)
             return xs, fs
 
-        xs, fs = jax.lax.cond(jnp.any(shrink), do_shrink, lambda xf: xf, (xs, fs))
+        def do_shrink_compact(xf):
+            xs, fs = xf
+            pid = jnp.argsort(~shrink, stable=True)[:cap]  # shrinking problems first
+            served = shrink[pid]  # [cap]
+            pts = best[pid][:, None] + sigma * (xs[pid, 1:] - best[pid][:, None])  # cap n n
+            f_pts = f_at(pts.reshape(cap * n, n), jnp.repeat(pid, n)).reshape(cap, n)
+            xs_p = jnp.where(served[:, None, None], xs[pid].at[:, 1:].set(pts), xs[pid])
+            fs_p = jnp.where(served[:, None], fs[pid].at[:, 1:].set(f_pts), fs[pid])
+            return xs.at[pid].set(xs_p), fs.at[pid].set(fs_p)
+
+        if cap < B:
+            rank = jnp.cumsum(shrink) - 1
+            shrink = shrink & (rank < cap)  # only these are served (and counted) this iteration
+            xs, fs = jax.lax.cond(jnp.any(shrink), do_shrink_compact, lambda xf: xf, (xs, fs))
+        else:
+            xs, fs = jax.lax.cond(jnp.any(shrink), do_shrink, lambda xf: xf, (xs, fs))
         xs, fs = _sort(xs, fs)
         n_evals = s["n_evals"] + jnp.where(active, 2 + n * shrink, 0)
         return dict(

@@ -61,3 +61,26 @@ def test_piecewise_constant_objective_stays_finite():
     f = lambda x: jnp.floor(jnp.sum((x - 1.0) ** 2) * 20.0) / 20.0  # noqa: E731
     res = jax.jit(lambda x0: nelder_mead(f, x0, step=0.3, max_iter=300))(jnp.zeros(3))
     assert float(res.fun) <= 0.05
+
+
+def test_shrink_compaction_reaches_the_same_minima():
+    """Capped shrinks (f_at + shrink_capacity) only delay shrinks: same minima, convergence."""
+    rng = np.random.default_rng(11)
+    B, n = 16, 4
+    centers = jnp.asarray(rng.uniform(-2, 2, size=(B, n)), jnp.float32)
+
+    def f(x):  # [B, n] -> [B], row i is problem i; a Rosenbrock-like valley forces shrinks
+        return f_at(x, jnp.arange(x.shape[0]))
+
+    def f_at(x, idx):
+        d = x - centers[idx]
+        return jnp.sum(d ** 2, axis=-1) + 5.0 * (d[:, 1] - d[:, 0] ** 2) ** 2
+
+    kw = dict(step=0.7, max_iter=3000, xatol=1e-5, fatol=1e-10)
+    full = jax.jit(lambda x0: nelder_mead_batch(f, x0, **kw))(jnp.zeros((B, n)))
+    capped = jax.jit(lambda x0: nelder_mead_batch(f, x0, f_at=f_at, shrink_capacity=1 / B, **kw))(jnp.zeros((B, n)))
+    assert bool(jnp.all(full.converged)) and bool(jnp.all(capped.converged))
+    np.testing.assert_allclose(np.asarray(capped.x), np.asarray(centers), atol=2e-3)
+    np.testing.assert_allclose(np.asarray(full.x), np.asarray(centers), atol=2e-3)
+    with pytest.raises(ValueError, match="shrink_capacity"):
+        nelder_mead_batch(f, jnp.zeros((B, n)), f_at=f_at, shrink_capacity=0.0)

@@ -55,6 +55,8 @@ class CalibrationOptions:
     supersample: int = 2  # render at s x resolution and average-pool: fractional coverage (soft IoU)
     min_open_frames: int = 3  # fewer open frames: flagged, not calibrated
     restarts: int = 2  # re-run Nelder–Mead from its result with a fresh simplex (escapes stalls)
+    restart_max_iter: int = 150  # iterations of each restart (its simplex is half the size)
+    shrink_capacity: float = 0.125  # at most this share of a batch shrinks per iteration (speed)
     n_starts: int = 1  # independent initial simplices per episode, best kept (x evaluations)
     adaptive: bool = True  # Gao & Han's dimension-adaptive Nelder–Mead coefficients
     seed: int = 0  # for the displaced starts
@@ -179,16 +181,24 @@ def _solve_shard(renderer, q_open, T0, K, gt, *, height, width, opts: Calibratio
     S = opts.n_starts
 
     def make_loss(target, T0s, Ks):
+        def loss_at(x, idx):  # x [M, 6] for problems idx [M] -> [M]
+            T = pose_from_params(x, T0s[idx])
+            q = jnp.broadcast_to(q_open, (x.shape[0],) + q_open.shape)
+            cov = _coverage(renderer, q, T, Ks[idx], height, width, opts.supersample)
+            return 1.0 - iou_in_crop(cov, target[idx], 1.0)
+
         def loss(x):  # [B, 6] -> [B]
             T = pose_from_params(x, T0s)
             q = jnp.broadcast_to(q_open, (x.shape[0],) + q_open.shape)
             cov = _coverage(renderer, q, T, Ks, height, width, opts.supersample)
             return 1.0 - iou_in_crop(cov, target, 1.0)
+        loss.at = loss_at
         return loss
 
     step = jnp.array([opts.step_mm] * 3 + [opts.step_deg] * 3, jnp.float32)
-    nm = functools.partial(nelder_mead_batch, max_iter=opts.max_iter, xatol=opts.xatol, fatol=opts.fatol,
-                           adaptive=opts.adaptive)
+    def nm(loss, x0, step, max_iter):
+        return nelder_mead_batch(loss, x0, step, max_iter, opts.xatol, opts.fatol, opts.adaptive,
+                                 f_at=loss.at, shrink_capacity=opts.shrink_capacity)
     # stage 1: S starts per episode, flattened to S * E problems (start-major)
     offsets = jnp.zeros((S, 6), jnp.float32)
     if S > 1:
@@ -196,7 +206,7 @@ def _solve_shard(renderer, q_open, T0, K, gt, *, height, width, opts: Calibratio
         offsets = offsets.at[1:].set(signs * step)
     x0 = jnp.broadcast_to(offsets[:, None], (S, E, 6)).reshape(S * E, 6)
     rep = lambda a: jnp.concatenate([a] * S, axis=0)  # noqa: E731
-    res = nm(make_loss(rep(gt), rep(T0), rep(K)), x0, step)
+    res = nm(make_loss(rep(gt), rep(T0), rep(K)), x0, step, opts.max_iter)
     fun = res.fun.reshape(S, E)
     best = jnp.argmin(fun, axis=0)
     pick = lambda a: a.reshape((S, E) + a.shape[1:])[best, jnp.arange(E)]  # noqa: E731
@@ -206,7 +216,7 @@ def _solve_shard(renderer, q_open, T0, K, gt, *, height, width, opts: Calibratio
 
     def restart(r, st):
         x, _, _, n_iter, n_evals = st
-        res = nm(loss, x, step * 0.5 ** (r + 1).astype(jnp.float32))
+        res = nm(loss, x, step * 0.5 ** (r + 1).astype(jnp.float32), opts.restart_max_iter)
         return res.x, res.fun, res.converged, n_iter + res.n_iter, n_evals + res.n_evals
 
     x, fun, conv, n_iter, n_evals = jax.lax.fori_loop(0, opts.restarts, restart, state)

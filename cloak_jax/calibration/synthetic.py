@@ -1,7 +1,9 @@
 """Synthetic wrist-camera episodes with a known `T_ee_cam`, rendered by MuJoCo.
 
 A textured tabletop with random objects; the source embodiment's arm wanders around its home
-pose so the background moves while the gripper stays rigid in the wrist view; the gripper is
+pose (each joint within +-`arm_noise` rad, 0.3 by default: the wrist camera keeps looking down at
+the table, as in DROID, rather than at the floor or the sky) so the background moves while the
+gripper stays rigid in the wrist view; the gripper is
 open (g = 0, with sensor noise below tau_open) in most frames and closed in some. The camera sits
 at a known pose perturbed from the nominal one. These episodes are the ground truth for
 Silhouette Calibration's tests, benchmark and quickstart stage.
@@ -71,13 +73,13 @@ def scene_model(emb: Embodiment, rng: np.random.Generator, n_objects: int = 8) -
 def make_episode(
     emb: Embodiment,
     rng: np.random.Generator,
-    n_frames: int = 48,
+    n_frames: int = 64,
     height: int = 180,
     width: int = 320,
     max_trans: float = 0.01,
     max_rot_deg: float = 5.0,
     closed_fraction: float = 0.2,
-    arm_noise: float = 0.5,
+    arm_noise: float = 0.3,
 ) -> Episode:
     """One episode: frames of a wandering arm seen from a camera at a perturbed, known pose."""
     model = scene_model(emb, rng)

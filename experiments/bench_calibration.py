@@ -1,0 +1,105 @@
+"""Silhouette Calibration throughput: episodes/s of the batched, sharded Nelder–Mead solve.
+
+    # pseudo-GT masks of synthetic episodes (made here once, ~3 MB; see --save-masks):
+    python experiments/bench_calibration.py --masks out/calibration_masks.npz --batches 64 256 1024
+    # make that file from a calibrate.py synthetic cache (frames -> pseudo-GT, host side):
+    python experiments/bench_calibration.py --save-masks out/calibration_masks.npz --cache /tmp/syn50.pkl
+    # without a file: targets are our own masks at random +-1 cm / +-5 deg poses (oracle)
+    python experiments/bench_calibration.py --batches 8 64
+
+Times `calibrate_episodes(..., masks=...)` — the optimisation alone (the pseudo-GT is a cheap
+median/std reduction done once per episode) — with the default `CalibrationOptions` (DROID
+crop, soft IoU at supersample 2, adaptive Nelder–Mead, 2 restarts) at 180 x 320. The episode
+masks are tiled to each batch size; every episode starts from the nominal pose. Reports compile
+time (first call) separately from the steady-state time (second call), episodes/s, and the
+median number of loss evaluations (= rendered masks, each at 2x2 supersampling of the crop) per
+episode. Goal (issue 6): the paper's ~95k episodes in <= 30 min on one H100, i.e. >= 53 episodes/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import cloak_jax  # noqa: E402,F401
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from cloak_jax import robots  # noqa: E402
+from cloak_jax.calibration import CalibrationOptions, calibrate_episodes, pseudo_gt_mask  # noqa: E402
+from cloak_jax.calibration.synthetic import perturb  # noqa: E402
+from cloak_jax.raster import mask_renderer  # noqa: E402
+
+
+def save_masks(cache: str, path: str) -> None:
+    import pickle
+
+    eps = pickle.loads(Path(cache).read_bytes())
+    opts = CalibrationOptions()
+    H, W = eps[0].frames.shape[1:3]
+    crop = opts.crop_for(H, W)
+    masks = []
+    for e in eps:
+        n = len(e.frames)
+        m, _ = pseudo_gt_mask(jnp.asarray(e.frames), jnp.asarray(e.gripper), jnp.ones(n, bool), crop, opts.tau_open)
+        masks.append(np.asarray(m))
+    np.savez_compressed(path, masks=np.stack(masks), K=eps[0].K, T_init=np.stack([e.T_ee_cam_init for e in eps]),
+                        T_true=np.stack([e.T_ee_cam_true for e in eps]))
+    print(f"wrote {path}: {len(masks)} pseudo-GT masks {H} x {W}")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--masks", help=".npz with masks [E, H, W], K, T_init [E, 4, 4]")
+    p.add_argument("--save-masks", help="write the .npz from --cache and exit")
+    p.add_argument("--cache", help="calibrate.py --cache pickle of synthetic episodes")
+    p.add_argument("--batches", type=int, nargs="+", default=[8, 64])
+    p.add_argument("--height", type=int, default=180)
+    p.add_argument("--width", type=int, default=320)
+    a = p.parse_args()
+    if a.save_masks:
+        save_masks(a.cache, a.save_masks)
+        return
+    emb = robots.load("franka_robotiq")
+    if a.masks:
+        d = np.load(a.masks)
+        masks, K, T_init = d["masks"], d["K"], d["T_init"]
+    else:
+        H, W = a.height, a.width
+        K = emb.wrist_camera.K(H, W)
+        rng = np.random.default_rng(0)
+        T_true = np.stack([perturb(emb.wrist_camera.T_ee_cam, rng, 0.01, 5.0) for _ in range(16)])
+        q = jnp.asarray(emb.qpos(emb.arm_home(), 0.0), jnp.float32)
+        masks = np.asarray(mask_renderer(emb).render(jnp.broadcast_to(q, (16,) + q.shape), jnp.asarray(T_true, jnp.float32),
+                                                     jnp.asarray(K, jnp.float32), H, W))
+        T_init = np.broadcast_to(emb.wrist_camera.T_ee_cam, (16, 4, 4))
+    E0, H, W = masks.shape
+    dev = jax.devices()[0]
+    print(f"device: {dev.device_kind} x{jax.local_device_count()} ({jax.default_backend()}), jax {jax.__version__}; "
+          f"{E0} target masks {H} x {W} ({'pseudo-GT' if a.masks else 'oracle'}); options: {CalibrationOptions()}")
+    print("| episodes per call | compile s | solve s | episodes/s | loss evals / episode (median) |")
+    print("|---:|---:|---:|---:|---:|")
+    frames = np.zeros((4, H, W, 3), np.uint8)  # unused (masks= override); only validated
+    for B in a.batches:
+        idx = np.arange(B) % E0
+        eps = [(frames, np.zeros(4, np.float32))] * B
+        kw = dict(masks=masks[idx], min_open_frames=1)
+        t = time.perf_counter()
+        calibrate_episodes(emb, eps, K, T_init[idx], **kw)
+        first = time.perf_counter() - t
+        t = time.perf_counter()
+        res = calibrate_episodes(emb, eps, K, T_init[idx], **kw)
+        dt = time.perf_counter() - t
+        evals = np.median([r.n_evals for r in res])
+        print(f"| {B} | {first - dt:.1f} | {dt:.2f} | {B / dt:,.1f} | {evals:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    main()
