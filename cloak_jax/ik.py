@@ -16,6 +16,19 @@ The iteration converges to a (box-constrained) stationary point of the objective
     f(q) = sum_k ||W_k e_k(q)||^2 + ||posture * (q - q*)||^2                   (`objective`);
 damping and LM terms shape the path only.
 
+Public API (names stable):
+    kn = ik.kin(mj_model, [("site", "tip_left"), ("body", "panda_link8"), ...])   # host, once
+    p = ik.params(k, nv, frame_cost, lm_damping, posture_cost, damping_cost, damping, gamma)
+    t = ik.Targets(pos [k, 3], rot [k, 3, 3], q_posture [nv])
+    q = ik.solve(mjx_model, kn, p, t, q0, n_iters=60)   # jitted; one problem; vmap for batches
+    ik.step(...)        one iteration (for your own lax loop)
+    ik.objective(...)   f(q) above;  ik.residuals(...) per-frame position (m) / angle (rad) errors
+    ik.frames(...)      FK + world Jacobians of the frames;  ik.frame_errors(...) Mink's e and J
+    ik.box_qp(H, c, lo, hi)   the exact box-constrained step;  ik.cast(tree, dtype)
+For float64 parity with Mink: ``with jax.enable_x64(True):`` and ``ik.cast(x, jnp.float64)`` on
+kn, p, t. Warm start: pass the previous solution as q0. `cloak_jax.retarget` builds these for
+the paper's two retargeting directions.
+
 Scope: models whose joints are all hinges or slides (nq == nv, so q + dq is MuJoCo's
 `mj_integratePos`); every joint limited or not per `jnt_limited`. Frames are bodies or sites.
 Shapes: ``k`` frame tasks, ``nv`` DOFs (= nq), ``nb`` bodies, ``ns`` sites.

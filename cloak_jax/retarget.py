@@ -353,7 +353,8 @@ def src2trg(
     core = functools.partial(
         _src2trg_core, src=source, trg=target, n_iters=weights.n_iters, grip=grip, chain=bool(chain), wrist=wrist, fingers=fingers
     )
-    f = jax.vmap(lambda a, b: core(source.mjx_model, target.mjx_model, pl, a, b))
+    ms, mt = source.mjx_model, target.mjx_model  # built (cached) outside any trace
+    f = jax.vmap(lambda a, b: core(ms, mt, pl, a, b))
     out = f(jnp.asarray(qs.reshape((-1, H, source.nq)), dt), jnp.asarray(qt.reshape((-1, target.nq)), dt))
     return out.reshape(batch + (H, target.nq))
 
@@ -380,7 +381,8 @@ def trg2src(
     dt = _dtype()
     pl = ik.cast(plan(target, source, weights), dt)
     core = functools.partial(_trg2src_core, src=source, trg=target, n_iters=weights.n_iters, grip=grip, wrist=wrist, fingers=fingers)
-    f = jax.vmap(lambda a, b: core(target.mjx_model, source.mjx_model, pl, a, b))
+    mt, ms = target.mjx_model, source.mjx_model  # built (cached) outside any trace
+    f = jax.vmap(lambda a, b: core(mt, ms, pl, a, b))
     out = f(jnp.asarray(qt.reshape((-1, target.nq)), dt), jnp.asarray(qs.reshape((-1, source.nq)), dt))
     return out.reshape(batch + (source.nq,))
 

@@ -1,0 +1,197 @@
+"""IK benchmark: cloak_jax.ik vs Mink (same tasks, steps, limits), and batched GPU throughput.
+
+Modes (all problems use the paper's src2trg weights on the target's two tips + wrist regularizer,
+posture and damping, ConfigurationLimit gamma 0.95; targets are FK of random in-limit poses):
+
+  python experiments/bench_ik.py chunk  [--iters 60]      # CPU: one 16-step chunk, ours vs Mink
+  python experiments/bench_ik.py parity [--n 500 --iters 300]   # acceptance: converged parity
+  python experiments/bench_ik.py gpu    [--iters 20]      # batched solves/s (run on the H100)
+
+chunk: per target (franka_umi, franka_hand, yam), 16 steps, each warm-started from the previous
+  solution, `--iters` iterations per step, both solvers; prints median / p95 latency of the chunk
+  (ours: jitted float32, compile time separate; Mink: daqp, float64, prebuilt tasks and limits),
+  the speed-up, and accuracy side by side (tip error mm, max |q_ours - q_mink|).
+  ~1-2 min on a free 2-core CPU. Needs mink (dev extra).
+parity: per target, `--n` problems (start = goal + N(0, 0.3 rad) on the arm), both run `--iters`
+  iterations in float64; prints quantiles of objective ratio ours/Mink, tip errors of both,
+  and the count where Mink <= 1 mm but ours is not. ~3 min per target on 2 CPU cores.
+gpu: float32, batch sizes 2^10 .. 2^18 single-step problems (start = goal + N(0, 0.05 rad),
+  i.e. a control-rate warm start), `--iters` LM iterations each; prints solves/s, iterations per
+  solve, and the share reaching <= 1 mm on both tips. No mink needed (jax[cuda] only); ~2 min.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import cloak_jax  # noqa: F401  (CPU XLA flag before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cloak_jax import ik, robots
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+TARGETS = ("franka_umi", "franka_hand", "yam")
+FRAME_COST = np.array([[1, 1, 1, 0.05, 0.05, 0.05], [1, 1, 1, 0.05, 0.05, 0.05], [0, 0, 0, 0.1, 0.1, 0.1]])
+
+
+def setup(name: str):
+    """Embodiment, frames, Kin and src2trg Params (the paper's weights) for `name`."""
+    emb = robots.load(name)
+    emb.mjx_model  # build the (cached) MJX model outside any jit trace
+    frames = [("site", emb.tip_sites[0]), ("site", emb.tip_sites[1]), ("body", emb.ee_body)]
+    kn = ik.kin(emb.mj_model, frames)
+    arm = np.zeros(emb.mj_model.nv, bool)
+    arm[emb.arm_qadr] = True
+    p = ik.params(3, emb.mj_model.nv, FRAME_COST, 1.0, np.where(arm, 1e-2, 0.0), np.where(arm, 1.0, 0.1))
+    return emb, frames, kn, p
+
+
+def problems(emb, kn, rng, n: int, spread: float, dtype):
+    """n random reachable problems: Targets [n] (tips of FK(goal), wrist at the start) and q0 [n]."""
+    lo, hi = emb.arm_range[:, 0], emb.arm_range[:, 1]
+    a_goal = rng.uniform(lo + 0.2, hi - 0.2, size=(n, len(lo)))
+    a0 = np.clip(a_goal + rng.normal(0.0, spread, a_goal.shape), lo, hi)
+    q_goal = np.asarray(emb.qpos(a_goal, rng.uniform(size=n)), np.float64)
+    q0 = np.asarray(emb.qpos(a0, rng.uniform(size=n)), np.float64)
+    kn_d = ik.cast(kn, dtype)
+    fk = jax.jit(jax.vmap(lambda q: ik.frames(emb.mjx_model, kn_d, q)))
+    fg, f0 = fk(jnp.asarray(q_goal, dtype)), fk(jnp.asarray(q0, dtype))
+    pos = jnp.concatenate([fg.pos[:, :2], f0.pos[:, 2:]], axis=1)
+    rot = jnp.concatenate([fg.rot[:, :2], f0.rot[:, 2:]], axis=1)
+    return ik.Targets(pos, rot, jnp.asarray(q0, dtype)), jnp.asarray(q0, dtype)
+
+
+def tip_err_mm(emb, kn, t, q):
+    r = jax.jit(jax.vmap(lambda tt, qq: ik.residuals(emb.mjx_model, kn, tt, qq)))(t, q)
+    return 1e3 * np.asarray(r.pos[:, :2])
+
+
+def mode_chunk(iters: int, reps: int):
+    from tests.test_ik import mink_solve
+
+    print(f"# one 16-step chunk, {iters} iterations per step, warm start = previous step (CPU: {os.cpu_count()} cores)")
+    rng = np.random.default_rng(0)
+    for name in TARGETS:
+        emb, frames, kn, p = setup(name)
+        # a reachable chunk: the target's own smooth trajectory, tips from FK
+        H = 16
+        lo, hi = emb.arm_range[:, 0], emb.arm_range[:, 1]
+        a_mid = rng.uniform(lo + 0.4, hi - 0.4)
+        s = np.linspace(0, 1, H + 1)[:, None]
+        arm = a_mid + 0.1 * np.sin(2 * np.pi * 0.5 * s + np.arange(len(lo)))
+        q_traj = np.asarray(emb.qpos(arm, 0.5 * s[:, 0]), np.float64)
+        kn32, p32 = ik.cast(kn, jnp.float32), ik.cast(p, jnp.float32)
+        f = jax.jit(jax.vmap(lambda q: ik.frames(emb.mjx_model, kn32, q)))(jnp.asarray(q_traj[1:], jnp.float32))
+        q_start = q_traj[0]
+        f0 = ik.frames(emb.mjx_model, kn32, jnp.asarray(q_start, jnp.float32))
+        pos = jnp.concatenate([f.pos[:, :2], jnp.broadcast_to(f0.pos[2:], (H, 1, 3))], axis=1)
+        rot = jnp.concatenate([f.rot[:, :2], jnp.broadcast_to(f0.rot[2:], (H, 1, 3, 3))], axis=1)
+
+        @jax.jit
+        def chunk(pos, rot, q0):
+            def body(q, x):
+                q = ik.solve(emb.mjx_model, kn32, p32, ik.Targets(x[0], x[1], q), q, n_iters=iters)
+                return q, q
+
+            return jax.lax.scan(body, q0, (pos, rot))[1]
+
+        q0 = jnp.asarray(q_start, jnp.float32)
+        t0 = time.perf_counter()
+        q_ours = np.asarray(chunk(pos, rot, q0).block_until_ready())
+        compile_s = time.perf_counter() - t0
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            chunk(pos, rot, q0).block_until_ready()
+            ts.append(time.perf_counter() - t0)
+        # Mink: the same 16 problems, warm-started from its own previous solution
+        tm, q_prev, q_mink = [], q_start, []
+        pos64, rot64 = np.asarray(pos, np.float64), np.asarray(rot, np.float64)
+        for rep in range(max(1, reps // 5)):
+            q_prev, q_mink = q_start, []
+            t0 = time.perf_counter()
+            for h in range(H):
+                t = ik.Targets(pos64[h], rot64[h], q_prev)
+                q_prev = mink_solve(emb.mj_model, frames, p, t, q_prev, n_iters=iters)
+                q_mink.append(q_prev)
+            tm.append(time.perf_counter() - t0)
+        q_mink = np.asarray(q_mink)
+        t_all = ik.Targets(pos, rot, jnp.asarray(q_mink, jnp.float32))
+        e_ours = tip_err_mm(emb, kn32, t_all, jnp.asarray(q_ours))
+        e_mink = tip_err_mm(emb, kn32, t_all, jnp.asarray(q_mink, jnp.float32))
+        print(
+            f"{name:12s} ours {1e3 * np.median(ts):7.2f} ms (p95 {1e3 * np.percentile(ts, 95):6.2f}, compile {compile_s:.1f} s) | "
+            f"mink {1e3 * np.median(tm):8.1f} ms ({1e6 * np.median(tm) / H / iters:.0f} us/iter) | "
+            f"speed-up {np.median(tm) / np.median(ts):5.1f}x | tip err mm ours med {np.median(e_ours):.3f} max {e_ours.max():.3f}, "
+            f"mink med {np.median(e_mink):.3f} max {e_mink.max():.3f} | max|q_ours-q_mink| {np.abs(q_ours - q_mink).max():.1e} rad"
+        )
+
+
+def mode_parity(n: int, iters: int):
+    from tests.test_ik import mink_solve
+
+    jax.config.update("jax_enable_x64", True)
+    print(f"# converged parity, float64: {n} random reachable problems per target, {iters} iterations both")
+    for name in TARGETS:
+        emb, frames, kn, p = setup(name)
+        rng = np.random.default_rng(1)
+        kn64, p64 = ik.cast(kn, jnp.float64), ik.cast(p, jnp.float64)
+        t, q0 = problems(emb, kn, rng, n, 0.3, jnp.float64)
+        solve = jax.jit(jax.vmap(lambda tt, qq: ik.solve(emb.mjx_model, kn64, p64, tt, qq, n_iters=iters)))
+        q_ours = solve(t, q0)
+        t_np = jax.tree.map(np.asarray, t)
+        q_mink = np.stack([mink_solve(emb.mj_model, frames, p, jax.tree.map(lambda x: x[i], t_np), t_np.q_posture[i], iters) for i in range(n)])
+        obj = jax.jit(jax.vmap(lambda tt, qq: ik.objective(emb.mjx_model, kn64, p64, tt, qq)))
+        f_o, f_m = np.asarray(obj(t, q_ours)), np.asarray(obj(t, jnp.asarray(q_mink)))
+        e_o, e_m = tip_err_mm(emb, kn64, t, q_ours).max(1), tip_err_mm(emb, kn64, t, jnp.asarray(q_mink)).max(1)
+        ratio = f_o / np.maximum(f_m, 1e-300)
+        qs = [0.5, 0.9, 0.99, 1.0]
+        print(
+            f"{name:12s} objective ours/mink quantiles {np.round(np.quantile(ratio, qs), 6).tolist()} "
+            f"(> 1.01: {(ratio > 1.01).sum()}) | worst-tip err mm ours {np.round(np.quantile(e_o, qs), 3).tolist()} "
+            f"mink {np.round(np.quantile(e_m, qs), 3).tolist()} | mink<=1mm: {(e_m <= 1).sum()}, of those ours>1mm: "
+            f"{((e_m <= 1) & (e_o > 1)).sum()} | max|dq| {np.abs(np.asarray(q_ours) - q_mink).max():.1e}"
+        )
+
+
+def mode_gpu(iters: int):
+    print(f"# batched single-step tip solves, float32, {iters} iterations, device {jax.devices()[0]}")
+    for name in TARGETS:
+        emb, frames, kn, p = setup(name)
+        kn32, p32 = ik.cast(kn, jnp.float32), ik.cast(p, jnp.float32)
+        solve = jax.jit(jax.vmap(lambda tt, qq: ik.solve(emb.mjx_model, kn32, p32, tt, qq, n_iters=iters)))
+        for log_b in (10, 12, 14, 16, 18):
+            B = 2**log_b
+            t, q0 = problems(emb, kn, np.random.default_rng(log_b), B, 0.05, jnp.float32)
+            q = solve(t, q0).block_until_ready()
+            ts = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                solve(t, q0).block_until_ready()
+                ts.append(time.perf_counter() - t0)
+            e = tip_err_mm(emb, kn32, t, q).max(1)
+            print(
+                f"{name:12s} batch {B:7d}: {B / np.median(ts):12,.0f} solves/s ({1e3 * np.median(ts):8.2f} ms), "
+                f"{iters} iters/solve, tips <= 1 mm: {100 * np.mean(e <= 1):5.1f} %, median {np.median(e):.3f} mm"
+            )
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("mode", choices=["chunk", "parity", "gpu"])
+    ap.add_argument("--iters", type=int, default=None, help="LM iterations per solve")
+    ap.add_argument("--n", type=int, default=500, help="parity: problems per target")
+    ap.add_argument("--reps", type=int, default=20, help="chunk: timed repetitions (Mink: reps / 5)")
+    a = ap.parse_args()
+    if a.mode == "chunk":
+        mode_chunk(a.iters or 60, a.reps)
+    elif a.mode == "parity":
+        mode_parity(a.n, a.iters or 300)
+    else:
+        mode_gpu(a.iters or 20)
