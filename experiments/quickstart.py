@@ -6,9 +6,23 @@
 Stages (each writes into the output folder):
   1. embodiments - every robot seen from its own wrist camera, open and closed
                    (MuJoCo's renderer): ``contact_sheet.png`` + ``embodiments.json``.
-Later stages (masks, augmentation, retargeting, calibration, training) are added as they land.
+  2. masks       - our rasterized end-effector mask over MuJoCo's wrist render, every
+                   embodiment, open and closed: ``masks.png``.
+  3. calibration - Silhouette Calibration of synthetic episodes with a known, perturbed wrist
+                   camera: ``calibration.png`` (frame | initial | pseudo-GT | optimised, true
+                   pose outlined green), ``calibration.jsonl`` (the per-episode table) and the
+                   pose errors in ``summary.json``.
+  4. augment     - Cloak's mask augmentation on those frames, letterboxed to 224 x 224, with the
+                   source mask rendered at the calibrated pose: ``augment.png``.
+  5. data        - the small synthetic pick-and-place dataset in DROID's LeRobot layout (scripted
+                   expert) and one loader batch as the model sees it: ``data/``,
+                   ``data_batch.png``, ``data_report.txt``.
+  6. train       - a short `debug_cloak` training run on it (masks rendered, augmented and voted
+                   inside the jitted step), with validation: ``train_cloak/`` (checkpoint,
+                   ``metrics.jsonl``, ``loss.png``).
 
-Runtime: ~30 s on a 2-core CPU (most of it loading meshes and MuJoCo's software renderer).
+Runtime: ~7 min on the project's 2-core CPU while shared with other jobs (most of it compiling: the
+calibration solver, the rasterizer per embodiment, the train step).
 """
 
 from __future__ import annotations
@@ -27,7 +41,15 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from cloak_jax import mj_render, robots  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from cloak_jax import mj_render, raster, robots  # noqa: E402
+from cloak_jax.augment_figure import save_augment_grid  # noqa: E402
+from cloak_jax.calibration import calibrate_episodes, flag_outliers, pose_errors, write_table  # noqa: E402
+from cloak_jax.calibration.figure import save_calibration_figure  # noqa: E402
+from cloak_jax.calibration.synthetic import make_episodes  # noqa: E402
+from cloak_jax.letterbox import letterbox, letterbox_intrinsics  # noqa: E402
 from cloak_jax.robots import MissingAssetWheel  # noqa: E402
 from cloak_jax.robots.camera_fit import tip_pixels  # noqa: E402
 
@@ -80,13 +102,98 @@ def stage_embodiments(out: Path) -> list:
     return loaded
 
 
+def stage_masks(out: Path, embodiments: list, summary: dict) -> None:
+    """Our mask (magenta) over MuJoCo's wrist render, for every loaded embodiment."""
+    summary["mask_fraction_open_closed"] = raster.save_mask_overlays(out / "masks.png", [e.name for e in embodiments])
+    print(f"  wrote {out / 'masks.png'}")
+
+
+def stage_calibration(out: Path, n_episodes: int, summary: dict) -> list:
+    """Calibrate synthetic episodes (known truth) and report the pose errors."""
+    src = robots.load("franka_robotiq")
+    eps = make_episodes(src, n_episodes, seed=0, n_frames=48)
+    res = calibrate_episodes(src, [(e.frames, e.gripper) for e in eps], eps[0].K,
+                             np.stack([e.T_ee_cam_init for e in eps]), max_iter=150, restarts=1)
+    flag_outliers(res, src.wrist_camera.T_ee_cam, fraction=0.01)
+    write_table(out / "calibration.jsonl", res)
+    truth = [e.T_ee_cam_true for e in eps]
+    save_calibration_figure(out / "calibration.png", src, eps, res, truth)
+    et0, er0 = pose_errors(np.stack([e.T_ee_cam_init for e in eps]), np.stack(truth))
+    et, er = pose_errors(np.stack([r.T_ee_cam for r in res]), np.stack(truth))
+    summary["calibration"] = dict(
+        episodes=n_episodes,
+        initial_error_mm=np.round(et0 * 1e3, 2).tolist(), initial_error_deg=np.round(er0, 2).tolist(),
+        calibrated_error_mm=np.round(et * 1e3, 2).tolist(), calibrated_error_deg=np.round(er, 2).tolist(),
+        loss=[round(r.loss, 4) for r in res], status=[r.status for r in res])
+    print(f"  pose error {np.median(et0) * 1e3:.1f} mm / {np.median(er0):.1f} deg -> "
+          f"{np.median(et) * 1e3:.1f} mm / {np.median(er):.1f} deg (median of {n_episodes} episodes)")
+    print(f"  wrote {out / 'calibration.png'} and {out / 'calibration.jsonl'}")
+    return [(e, r) for e, r in zip(eps, res)]
+
+
+def stage_augment(out: Path, calibrated: list) -> None:
+    """Augmentation grid on calibrated frames: image and mask letterboxed to 224 x 224."""
+    src = robots.load("franka_robotiq")
+    images, masks = [], []
+    for e, r in calibrated:
+        H, W = e.frames.shape[1:3]
+        K224 = np.asarray(letterbox_intrinsics(jnp.asarray(e.K), H, W, 224, 224))
+        i = int(np.argmin(e.gripper))
+        images.append(np.asarray(letterbox(jnp.asarray(e.frames[i]), 224, 224)))
+        masks.append(np.asarray(raster.render_mask(src, e.qpos[i], r.T_ee_cam, K224, 224, 224, dilate_px=1)))
+    save_augment_grid(out / "augment.png", jax.random.key(0), np.stack(images), np.stack(masks), n_samples=7)
+    print(f"  wrote {out / 'augment.png'}")
+
+
+def stage_data(out: Path, max_token_len: int) -> Path:
+    """The synthetic fixture dataset and one batch of the input pipeline."""
+    from cloak_jax.data import DataConfig, batch_sheet, make_loader, synthetic
+
+    root = synthetic.fixture(out / "data")
+    loader = make_loader(DataConfig(root=str(root), batch_size=8, max_token_len=max_token_len))
+    batch_sheet(next(iter(loader)), out / "data_batch.png")
+    (out / "data_report.txt").write_text(loader.episodes.report.summary())
+    print(f"  wrote {out / 'data_batch.png'} ({loader.episodes.report.summary()})")
+    return root
+
+
+def stage_train(out: Path, root: Path, steps: int, summary: dict) -> None:
+    """A short Cloak training run of the debug model on the fixture."""
+    from cloak_jax import train
+
+    cfg = train.get_config("debug_cloak").replace(
+        num_train_steps=steps, val_interval=steps // 2, save_interval=steps, overwrite=True, progress=True,
+        dataset_dir=str(root), checkpoint_dir=str(out / "train_cloak"))
+    rows = train.train(cfg)
+    val = [(r["step"], round(r["val_loss"], 4)) for r in rows if "val_loss" in r]
+    summary["train"] = dict(config="debug_cloak", steps=steps, val_loss=val,
+                            final_train_loss=round(float(rows[-1].get("loss", float("nan"))), 4))
+    print(f"  validation loss {val}; wrote {out / 'train_cloak'}/")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("out/quickstart"), help="output folder")
+    parser.add_argument("--episodes", type=int, default=4, help="synthetic episodes to calibrate")
+    parser.add_argument("--train-steps", type=int, default=30, help="steps of the short training run")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    summary: dict = {}
     print("[1] embodiments")
-    stage_embodiments(args.out)
+    loaded = stage_embodiments(args.out)
+    print("[2] masks")
+    stage_masks(args.out, loaded, summary)
+    print("[3] calibration")
+    calibrated = stage_calibration(args.out, args.episodes, summary)
+    print("[4] augment")
+    stage_augment(args.out, calibrated)
+    print("[5] data")
+    from cloak_jax.train import get_config as train_config
+
+    root = stage_data(args.out, train_config("debug_cloak").max_token_len)
+    print("[6] train")
+    stage_train(args.out, root, args.train_steps, summary)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"done: results in {args.out}/")
 
 
