@@ -14,14 +14,17 @@ Stages (each writes into the output folder):
                    pose errors in ``summary.json``.
   4. augment     - Cloak's mask augmentation on those frames, letterboxed to 224 x 224, with the
                    source mask rendered at the calibrated pose: ``augment.png``.
-  5. data        - the small synthetic pick-and-place dataset in DROID's LeRobot layout (scripted
+  5. retarget    - a source trajectory replayed on the five-fingered hand and the UMI gripper by
+                   tip-pose retargeting (src2trg, then trg2src back): ``retarget.png`` (tip paths,
+                   residuals), errors in ``summary.json``.
+  6. data        - the small synthetic pick-and-place dataset in DROID's LeRobot layout (scripted
                    expert) and one loader batch as the model sees it: ``data/``,
                    ``data_batch.png``, ``data_report.txt``.
-  6. train       - a short `debug_cloak` training run on it (masks rendered, augmented and voted
+  7. train       - a short `debug_cloak` training run on it (masks rendered, augmented and voted
                    inside the jitted step), with validation: ``train_cloak/`` (checkpoint,
                    ``metrics.jsonl``, ``loss.png``).
 
-Runtime: ~7 min on the project's 2-core CPU while shared with other jobs (most of it compiling: the
+Runtime: ~9 min on the project's 2-core CPU while shared with other jobs (most of it compiling: the
 calibration solver, the rasterizer per embodiment, the train step).
 """
 
@@ -145,6 +148,17 @@ def stage_augment(out: Path, calibrated: list) -> None:
     print(f"  wrote {out / 'augment.png'}")
 
 
+def stage_retarget(out: Path, summary: dict) -> None:
+    """Tip-pose retargeting of a source trajectory onto the hand and the UMI gripper."""
+    from cloak_jax.retarget_figure import retarget_figure
+
+    summary["retarget"] = res = retarget_figure(out / "retarget.png")
+    for t, r in res.items():
+        print(f"  {t}: src2trg tip error median {r['src2trg_tip_err_mm_median']:.2f} mm, round trip "
+              f"median {r['round_trip_tip_err_mm_median']:.2f} mm")
+    print(f"  wrote {out / 'retarget.png'}")
+
+
 def stage_data(out: Path, max_token_len: int) -> Path:
     """The synthetic fixture dataset and one batch of the input pipeline."""
     from cloak_jax.data import DataConfig, batch_sheet, make_loader, synthetic
@@ -187,11 +201,13 @@ def main(argv=None) -> None:
     calibrated = stage_calibration(args.out, args.episodes, summary)
     print("[4] augment")
     stage_augment(args.out, calibrated)
-    print("[5] data")
+    print("[5] retarget")
+    stage_retarget(args.out, summary)
+    print("[6] data")
     from cloak_jax.train import get_config as train_config
 
     root = stage_data(args.out, train_config("debug_cloak").max_token_len)
-    print("[6] train")
+    print("[7] train")
     stage_train(args.out, root, args.train_steps, summary)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"done: results in {args.out}/")
