@@ -3,21 +3,23 @@
 Modes (all problems use the paper's src2trg weights on the target's two tips + wrist regularizer,
 posture and damping, ConfigurationLimit gamma 0.95; targets are FK of random in-limit poses):
 
-  python experiments/bench_ik.py chunk  [--iters 60]      # CPU: one 16-step chunk, ours vs Mink
+  python experiments/bench_ik.py chunk  [--iters 60] [--parallel]   # CPU: one 16-step chunk vs Mink
   python experiments/bench_ik.py parity [--n 500 --iters 300]   # acceptance: converged parity
   python experiments/bench_ik.py gpu    [--iters 20]      # batched solves/s (run on the H100)
 
 chunk: per target (franka_umi, franka_hand, yam), 16 steps, each warm-started from the previous
-  solution, `--iters` iterations per step, both solvers; prints median / p95 latency of the chunk
+  solution (--parallel: every step from the chunk's start, ours vmapped over the chunk), `--iters` iterations per step, both solvers; prints median / p95 latency of the chunk
   (ours: jitted float32, compile time separate; Mink: daqp, float64, prebuilt tasks and limits),
   the speed-up, and accuracy side by side (tip error mm, max |q_ours - q_mink|).
   ~1-2 min on a free 2-core CPU. Needs mink (dev extra).
 parity: per target, `--n` problems (start = goal + N(0, 0.3 rad) on the arm), both run `--iters`
   iterations in float64; prints quantiles of objective ratio ours/Mink, tip errors of both,
-  and the count where Mink <= 1 mm but ours is not. ~3 min per target on 2 CPU cores.
-gpu: float32, batch sizes 2^10 .. 2^18 single-step problems (start = goal + N(0, 0.05 rad),
-  i.e. a control-rate warm start), `--iters` LM iterations each; prints solves/s, iterations per
-  solve, and the share reaching <= 1 mm on both tips. No mink needed (jax[cuda] only); ~2 min.
+  the count where Mink <= 1 mm but ours is not, and f(iters)/f(2 iters) of ours (1 = converged).
+  ~2-3 min per target on 2 CPU cores.
+gpu: float32, batch sizes 2^10 .. 2^18 single-step problems (start = goal + N(0, 0.02 rad):
+  a control-rate warm start), `--iters` (40) LM iterations each; prints solves/s, iterations per
+  solve, and the share reaching <= 1 mm on both tips. No mink needed (jax[cuda] only); ~2-4 min
+  (compiles dominate). CPU smoke run: `gpu --max-log-batch 10`.
 """
 
 from __future__ import annotations
@@ -53,7 +55,11 @@ def setup(name: str):
 
 
 def problems(emb, kn, rng, n: int, spread: float, dtype):
-    """n random reachable problems: Targets [n] (tips of FK(goal), wrist at the start) and q0 [n]."""
+    """n random reachable problems: Targets [n] and starts q0 [n].
+
+    Tips: FK of a random in-limit goal; the wrist regularizer aims at the goal's wrist orientation
+    (consistent targets, as `retarget`'s default wrist="matched"); posture target: the start.
+    """
     lo, hi = emb.arm_range[:, 0], emb.arm_range[:, 1]
     a_goal = rng.uniform(lo + 0.2, hi - 0.2, size=(n, len(lo)))
     a0 = np.clip(a_goal + rng.normal(0.0, spread, a_goal.shape), lo, hi)
@@ -62,9 +68,7 @@ def problems(emb, kn, rng, n: int, spread: float, dtype):
     kn_d = ik.cast(kn, dtype)
     fk = jax.jit(jax.vmap(lambda q: ik.frames(emb.mjx_model, kn_d, q)))
     fg, f0 = fk(jnp.asarray(q_goal, dtype)), fk(jnp.asarray(q0, dtype))
-    pos = jnp.concatenate([fg.pos[:, :2], f0.pos[:, 2:]], axis=1)
-    rot = jnp.concatenate([fg.rot[:, :2], f0.rot[:, 2:]], axis=1)
-    return ik.Targets(pos, rot, jnp.asarray(q0, dtype)), jnp.asarray(q0, dtype)
+    return ik.Targets(fg.pos, fg.rot, jnp.asarray(q0, dtype)), jnp.asarray(q0, dtype)
 
 
 def tip_err_mm(emb, kn, t, q):
@@ -72,10 +76,11 @@ def tip_err_mm(emb, kn, t, q):
     return 1e3 * np.asarray(r.pos[:, :2])
 
 
-def mode_chunk(iters: int, reps: int):
+def mode_chunk(iters: int, reps: int, parallel: bool):
     from tests.test_ik import mink_solve
 
-    print(f"# one 16-step chunk, {iters} iterations per step, warm start = previous step (CPU: {os.cpu_count()} cores)")
+    warm = "the chunk's start for every step (vmapped)" if parallel else "previous step (lax.scan)"
+    print(f"# one 16-step chunk, {iters} iterations per step, warm start = {warm} (CPU: {os.cpu_count()} cores)")
     rng = np.random.default_rng(0)
     for name in TARGETS:
         emb, frames, kn, p = setup(name)
@@ -89,12 +94,14 @@ def mode_chunk(iters: int, reps: int):
         kn32, p32 = ik.cast(kn, jnp.float32), ik.cast(p, jnp.float32)
         f = jax.jit(jax.vmap(lambda q: ik.frames(emb.mjx_model, kn32, q)))(jnp.asarray(q_traj[1:], jnp.float32))
         q_start = q_traj[0]
-        f0 = ik.frames(emb.mjx_model, kn32, jnp.asarray(q_start, jnp.float32))
-        pos = jnp.concatenate([f.pos[:, :2], jnp.broadcast_to(f0.pos[2:], (H, 1, 3))], axis=1)
-        rot = jnp.concatenate([f.rot[:, :2], jnp.broadcast_to(f0.rot[2:], (H, 1, 3, 3))], axis=1)
+        pos, rot = f.pos, f.rot  # tips and the wrist regularizer from FK (consistent, as retarget's default)
 
         @jax.jit
         def chunk(pos, rot, q0):
+            if parallel:
+                one = lambda p_, r_: ik.solve(emb.mjx_model, kn32, p32, ik.Targets(p_, r_, q0), q0, n_iters=iters)
+                return jax.vmap(one)(pos, rot)
+
             def body(q, x):
                 q = ik.solve(emb.mjx_model, kn32, p32, ik.Targets(x[0], x[1], q), q, n_iters=iters)
                 return q, q
@@ -117,12 +124,13 @@ def mode_chunk(iters: int, reps: int):
             q_prev, q_mink = q_start, []
             t0 = time.perf_counter()
             for h in range(H):
-                t = ik.Targets(pos64[h], rot64[h], q_prev)
-                q_prev = mink_solve(emb.mj_model, frames, p, t, q_prev, n_iters=iters)
+                q_from = q_start if parallel else q_prev
+                t = ik.Targets(pos64[h], rot64[h], q_from)
+                q_prev = mink_solve(emb.mj_model, frames, p, t, q_from, n_iters=iters)
                 q_mink.append(q_prev)
             tm.append(time.perf_counter() - t0)
         q_mink = np.asarray(q_mink)
-        t_all = ik.Targets(pos, rot, jnp.asarray(q_mink, jnp.float32))
+        t_all = ik.Targets(pos, rot, jnp.zeros((H, emb.nq), jnp.float32))  # (q_posture unused here)
         e_ours = tip_err_mm(emb, kn32, t_all, jnp.asarray(q_ours))
         e_mink = tip_err_mm(emb, kn32, t_all, jnp.asarray(q_mink, jnp.float32))
         print(
@@ -145,30 +153,34 @@ def mode_parity(n: int, iters: int):
         t, q0 = problems(emb, kn, rng, n, 0.3, jnp.float64)
         solve = jax.jit(jax.vmap(lambda tt, qq: ik.solve(emb.mjx_model, kn64, p64, tt, qq, n_iters=iters)))
         q_ours = solve(t, q0)
+        solve2 = jax.jit(jax.vmap(lambda tt, qq: ik.solve(emb.mjx_model, kn64, p64, tt, qq, n_iters=iters)))
+        q_ours2 = solve2(t, q_ours)  # `iters` more: how converged the budget is
         t_np = jax.tree.map(np.asarray, t)
         q_mink = np.stack([mink_solve(emb.mj_model, frames, p, jax.tree.map(lambda x: x[i], t_np), t_np.q_posture[i], iters) for i in range(n)])
         obj = jax.jit(jax.vmap(lambda tt, qq: ik.objective(emb.mjx_model, kn64, p64, tt, qq)))
         f_o, f_m = np.asarray(obj(t, q_ours)), np.asarray(obj(t, jnp.asarray(q_mink)))
         e_o, e_m = tip_err_mm(emb, kn64, t, q_ours).max(1), tip_err_mm(emb, kn64, t, jnp.asarray(q_mink)).max(1)
         ratio = f_o / np.maximum(f_m, 1e-300)
+        conv = f_o / np.maximum(np.asarray(obj(t, q_ours2)), 1e-300)
         qs = [0.5, 0.9, 0.99, 1.0]
         print(
             f"{name:12s} objective ours/mink quantiles {np.round(np.quantile(ratio, qs), 6).tolist()} "
             f"(> 1.01: {(ratio > 1.01).sum()}) | worst-tip err mm ours {np.round(np.quantile(e_o, qs), 3).tolist()} "
             f"mink {np.round(np.quantile(e_m, qs), 3).tolist()} | mink<=1mm: {(e_m <= 1).sum()}, of those ours>1mm: "
-            f"{((e_m <= 1) & (e_o > 1)).sum()} | max|dq| {np.abs(np.asarray(q_ours) - q_mink).max():.1e}"
+            f"{((e_m <= 1) & (e_o > 1)).sum()} | max|dq| {np.abs(np.asarray(q_ours) - q_mink).max():.1e} | "
+            f"f(iters)/f(2 iters) quantiles {np.round(np.quantile(conv, qs), 4).tolist()}"
         )
 
 
-def mode_gpu(iters: int):
-    print(f"# batched single-step tip solves, float32, {iters} iterations, device {jax.devices()[0]}")
+def mode_gpu(iters: int, max_log_batch: int, spread: float):
+    print(f"# batched single-step tip solves, float32, {iters} iterations, start = goal + N(0, {spread} rad), device {jax.devices()[0]}")
     for name in TARGETS:
         emb, frames, kn, p = setup(name)
         kn32, p32 = ik.cast(kn, jnp.float32), ik.cast(p, jnp.float32)
         solve = jax.jit(jax.vmap(lambda tt, qq: ik.solve(emb.mjx_model, kn32, p32, tt, qq, n_iters=iters)))
-        for log_b in (10, 12, 14, 16, 18):
+        for log_b in range(10, max_log_batch + 1, 2):
             B = 2**log_b
-            t, q0 = problems(emb, kn, np.random.default_rng(log_b), B, 0.05, jnp.float32)
+            t, q0 = problems(emb, kn, np.random.default_rng(log_b), B, spread, jnp.float32)
             q = solve(t, q0).block_until_ready()
             ts = []
             for _ in range(5):
@@ -188,10 +200,13 @@ if __name__ == "__main__":
     ap.add_argument("--iters", type=int, default=None, help="LM iterations per solve")
     ap.add_argument("--n", type=int, default=500, help="parity: problems per target")
     ap.add_argument("--reps", type=int, default=20, help="chunk: timed repetitions (Mink: reps / 5)")
+    ap.add_argument("--spread", type=float, default=0.02, help="gpu: start = goal + N(0, spread) rad on the arm")
+    ap.add_argument("--max-log-batch", type=int, default=18, help="gpu: largest batch is 2**this")
+    ap.add_argument("--parallel", action="store_true", help="chunk: every step from the chunk's start (vmapped)")
     a = ap.parse_args()
     if a.mode == "chunk":
-        mode_chunk(a.iters or 60, a.reps)
+        mode_chunk(a.iters or 60, a.reps, a.parallel)
     elif a.mode == "parity":
         mode_parity(a.n, a.iters or 300)
     else:
-        mode_gpu(a.iters or 20)
+        mode_gpu(a.iters or 40, a.max_log_batch, a.spread)
