@@ -125,3 +125,15 @@ def test_bad_qpos_errors():
         kinematics.camera_pose(e, q)
     with pytest.raises(ValueError, match="no site named"):
         kinematics.site_poses(e, np.zeros(13), ["nope"])
+
+
+def test_mjx_model_first_built_inside_jit_holds_no_tracers():
+    """Embodiment.mjx_model accessed first under jit caches concrete arrays (reusable later)."""
+    import jax
+
+    emb = robots.load("franka_umi")
+    emb.__dict__.pop("mjx_model", None)  # as if never built
+    q = np.zeros(emb.nq, np.float32)
+    first = jax.jit(lambda q: kinematics.fk(emb.mjx_model, q).xpos.sum())(q)
+    again = jax.jit(lambda q: 2.0 * kinematics.fk(emb.mjx_model, q).xpos.sum())(q)
+    np.testing.assert_allclose(float(again), 2.0 * float(first), rtol=1e-6)

@@ -191,10 +191,16 @@ class Embodiment:
 
     @functools.cached_property
     def mjx_model(self):
-        """The MJX model (built on first use: `mujoco.mjx.put_model`)."""
+        """The MJX model (built on first use: `mujoco.mjx.put_model`).
+
+        Built under `jax.ensure_compile_time_eval()`, so a first access inside `jax.jit` still
+        caches concrete arrays, not that trace's tracers.
+        """
+        import jax
         from mujoco import mjx
 
-        return mjx.put_model(self.mj_model)
+        with jax.ensure_compile_time_eval():
+            return mjx.put_model(self.mj_model)
 
     def check_qpos(self, qpos) -> np.ndarray:
         """Host-side validation of a concrete qpos [*b, nq]; returns it as a numpy array."""
