@@ -84,6 +84,14 @@ def _f64(*trees):
     return [ik.cast(t, jnp.float64) for t in trees]
 
 
+def _mjx64(emb):
+    """A float64 MJX model (call inside `enable_x64`): `emb.mjx_model` is cached in whatever
+    precision was active when first built, float32 if another test got there first."""
+    from mujoco import mjx
+
+    return mjx.put_model(emb.mj_model)
+
+
 def _random_rot(rng, angle=None):
     w = rng.normal(size=3)
     w /= np.linalg.norm(w)
@@ -135,7 +143,7 @@ def test_frame_jacobians_match_mujoco(name):
     d = mujoco.MjData(m)
     with enable_x64(True):
         (kn64,) = _f64(kn)
-        f = jax.jit(ik.frames)(emb.mjx_model, kn64, jnp.asarray(q0))
+        f = jax.jit(ik.frames)(_mjx64(emb), kn64, jnp.asarray(q0))
         d.qpos[:] = q0
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
@@ -156,7 +164,7 @@ def test_error_jacobian_matches_finite_differences(name):
     emb, frames, kn, p, t, q0, _ = _problem(name, rng)
     with enable_x64(True):
         kn64, t64 = _f64(kn, t)
-        m = emb.mjx_model
+        m = _mjx64(emb)
 
         def err(q):
             return ik.frame_errors(ik.frames(m, kn64, q), t64.pos, t64.rot)
@@ -222,7 +230,7 @@ def test_iterates_match_mink(name):
         q_ref = mink_solve(emb.mj_model, frames, p, t, q0, n_iters=25)
         with enable_x64(True):
             kn64, p64, t64 = _f64(kn, p, t)
-            q = np.asarray(ik.solve(emb.mjx_model, kn64, p64, t64, jnp.asarray(q0), n_iters=25))
+            q = np.asarray(ik.solve(_mjx64(emb), kn64, p64, t64, jnp.asarray(q0), n_iters=25))
         np.testing.assert_allclose(q, q_ref, atol=1e-8)
 
 
@@ -235,7 +243,7 @@ def test_converged_objective_and_errors_match_mink():
             q_ref = mink_solve(emb.mj_model, frames, p, t, q0, n_iters=150)
             with enable_x64(True):
                 kn64, p64, t64 = _f64(kn, p, t)
-                m = emb.mjx_model
+                m = _mjx64(emb)
                 q = ik.solve(m, kn64, p64, t64, jnp.asarray(q0), n_iters=150)
                 f_ours = float(ik.objective(m, kn64, p64, t64, q))
                 f_ref = float(ik.objective(m, kn64, p64, t64, jnp.asarray(q_ref)))
