@@ -52,7 +52,7 @@ from cloak_jax.augment_figure import save_augment_grid  # noqa: E402
 from cloak_jax.calibration import calibrate_episodes, flag_outliers, pose_errors, write_table  # noqa: E402
 from cloak_jax.calibration.figure import save_calibration_figure  # noqa: E402
 from cloak_jax.calibration.synthetic import make_episodes  # noqa: E402
-from cloak_jax.letterbox import letterbox, letterbox_intrinsics  # noqa: E402
+from cloak_jax.letterbox import letterbox, letterbox_band, letterbox_intrinsics  # noqa: E402
 from cloak_jax.robots import MissingAssetWheel  # noqa: E402
 from cloak_jax.robots.camera_fit import tip_pixels  # noqa: E402
 
@@ -143,7 +143,8 @@ def stage_augment(out: Path, calibrated: list) -> None:
         K224 = np.asarray(letterbox_intrinsics(jnp.asarray(e.K), H, W, 224, 224))
         i = int(np.argmin(e.gripper))
         images.append(np.asarray(letterbox(jnp.asarray(e.frames[i]), 224, 224)))
-        masks.append(np.asarray(raster.render_mask(src, e.qpos[i], r.T_ee_cam, K224, 224, 224, dilate_px=1)))
+        m = np.asarray(raster.render_mask(src, e.qpos[i], r.T_ee_cam, K224, 224, 224, dilate_px=1))
+        masks.append(m & np.asarray(letterbox_band(H, W, 224, 224)))  # the padding rows hold no gripper
     save_augment_grid(out / "augment.png", jax.random.key(0), np.stack(images), np.stack(masks), n_samples=7)
     print(f"  wrote {out / 'augment.png'}")
 
