@@ -130,6 +130,7 @@ class MaskPipeline:
                 return augment.overlap_augment(k_aug, img, m, self._target(k_target, gg), aug)
 
             image, mask = jax.vmap(one)(keys, wrist, src, jnp.clip(gripper, 0.0, 1.0))
+        mask = mask & self.band  # capsules / T(g) may reach the letterbox padding: never masked
         return WristMasks(image, src, mask, augment.patch_mask(mask, self.patch_size))
 
     def _target(self, key: jax.Array, g: Float[Array, ""]) -> Bool[Array, "h w"]:

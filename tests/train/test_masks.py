@@ -71,7 +71,9 @@ def test_cloak_augmentation_is_the_augment_kernel_with_per_sample_keys(toy):
     f = from_source("cloak", True)
     out = f(key, b["wrist"], ref, b["qpos_src"][:, 7])
     img, mask = augment.augment_batch(jax.random.split(key, 4), jnp.asarray(b["wrist"]), jnp.asarray(ref))
-    np.testing.assert_array_equal(np.asarray(out.mask), np.asarray(mask))
+    band = np.asarray(letterbox_band(180, 320, 224, 224))
+    np.testing.assert_array_equal(np.asarray(out.mask), np.asarray(mask) & band)  # padding never masked
+    assert not np.asarray(out.mask)[:, ~band.any(1)].any()
     np.testing.assert_array_equal(np.asarray(out.wrist), np.asarray(img))
     other = f(jax.random.key(4), b["wrist"], ref, b["qpos_src"][:, 7])
     assert (np.asarray(other.mask) != np.asarray(out.mask)).any(), "different keys, different augmentations"
