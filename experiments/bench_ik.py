@@ -5,7 +5,7 @@ posture and damping, ConfigurationLimit gamma 0.95; targets are FK of random in-
 
   python experiments/bench_ik.py chunk  [--iters 60] [--parallel]   # CPU: one 16-step chunk vs Mink
   python experiments/bench_ik.py parity [--n 500 --iters 300]   # acceptance: converged parity
-  python experiments/bench_ik.py gpu    [--iters 20]      # batched solves/s (run on the H100)
+  python experiments/bench_ik.py gpu    [--iters 10 --damping 0.01]   # batched solves/s (H100)
 
 chunk: per target (franka_umi, franka_hand, yam), 16 steps, each warm-started from the previous
   solution (--parallel: every step from the chunk's start, ours vmapped over the chunk), `--iters` iterations per step, both solvers; prints median / p95 latency of the chunk
@@ -19,8 +19,11 @@ parity: per target, `--n` problems (start = goal + N(0, 0.3 rad) on the arm), bo
   the count where Mink <= 1 mm but ours is not, and f(iters)/f(2 iters) of ours (1 = converged).
   ~2-3 min per target on 2 CPU cores.
 gpu: float32, batch sizes 2^10 .. 2^18 single-step problems (start = goal + N(0, 0.02 rad):
-  a control-rate warm start), `--iters` (40) LM iterations each; prints solves/s, iterations per
-  solve, and the share reaching <= 1 mm on both tips. No mink needed (jax[cuda] only); ~2-4 min
+  a control-rate warm start), `--iters` (10) LM iterations each at arm damping `--damping`
+  (0.01: the damping weighs the step, not the pose, so the minimiser is the paper's objective's;
+  at the paper's 1.0 the loop needs hundreds of iterations to converge); prints solves/s,
+  iterations per solve, the share reaching <= 1 mm on both tips, and at batch 2^10 how converged
+  the budget is: the share whose objective is within 1 % of a run 20x longer from the result. No mink needed (jax[cuda] only); ~2-4 min
   (compiles dominate). CPU smoke run: `gpu --max-log-batch 10`.
 """
 
@@ -44,15 +47,19 @@ TARGETS = ("franka_umi", "franka_hand", "yam")
 FRAME_COST = np.array([[1, 1, 1, 0.05, 0.05, 0.05], [1, 1, 1, 0.05, 0.05, 0.05], [0, 0, 0, 0.1, 0.1, 0.1]])
 
 
-def setup(name: str):
-    """Embodiment, frames, Kin and src2trg Params (the paper's weights) for `name`."""
+def setup(name: str, damping: float = 1.0):
+    """Embodiment, frames, Kin and src2trg Params (the paper's weights) for `name`.
+
+    `damping`: the DampingTask cost on the arm (the paper's 1.0; fingers get 0.1x). It weighs the
+    step, not the pose, so it changes how fast the loop converges but not the minimiser.
+    """
     emb = robots.load(name)
     emb.mjx_model  # build the (cached) MJX model outside any jit trace
     frames = [("site", emb.tip_sites[0]), ("site", emb.tip_sites[1]), ("body", emb.ee_body)]
     kn = ik.kin(emb.mj_model, frames)
     arm = np.zeros(emb.mj_model.nv, bool)
     arm[emb.arm_qadr] = True
-    p = ik.params(3, emb.mj_model.nv, FRAME_COST, 1.0, np.where(arm, 1e-2, 0.0), np.where(arm, 1.0, 0.1))
+    p = ik.params(3, emb.mj_model.nv, FRAME_COST, 1.0, np.where(arm, 1e-2, 0.0), np.where(arm, damping, 0.1 * damping))
     return emb, frames, kn, p
 
 
@@ -175,12 +182,17 @@ def mode_parity(n: int, iters: int):
         )
 
 
-def mode_gpu(iters: int, max_log_batch: int, spread: float):
-    print(f"# batched single-step tip solves, float32, {iters} iterations, start = goal + N(0, {spread} rad), device {jax.devices()[0]}")
+def mode_gpu(iters: int, max_log_batch: int, spread: float, damping: float):
+    print(
+        f"# batched single-step tip solves, float32, {iters} iterations, damping {damping:g}, "
+        f"start = goal + N(0, {spread} rad), device {jax.devices()[0]}"
+    )
     for name in TARGETS:
-        emb, frames, kn, p = setup(name)
+        emb, frames, kn, p = setup(name, damping)
         kn32, p32 = ik.cast(kn, jnp.float32), ik.cast(p, jnp.float32)
         solve = jax.jit(jax.vmap(lambda tt, qq: ik.solve(emb.mjx_model, kn32, p32, tt, qq, n_iters=iters)))
+        solve_ref = jax.jit(jax.vmap(lambda tt, qq: ik.solve(emb.mjx_model, kn32, p32, tt, qq, n_iters=20 * iters)))
+        obj = jax.jit(jax.vmap(lambda tt, qq: ik.objective(emb.mjx_model, kn32, p32, tt, qq)))
         for log_b in range(10, max_log_batch + 1, 2):
             B = 2**log_b
             t, q0 = problems(emb, kn, np.random.default_rng(log_b), B, spread, jnp.float32)
@@ -191,10 +203,21 @@ def mode_gpu(iters: int, max_log_batch: int, spread: float):
                 solve(t, q0).block_until_ready()
                 ts.append(time.perf_counter() - t0)
             e = tip_err_mm(emb, kn32, t, q).max(1)
-            print(
+            line = (
                 f"{name:12s} batch {B:7d}: {B / np.median(ts):12,.0f} solves/s ({1e3 * np.median(ts):8.2f} ms), "
                 f"{iters} iters/solve, tips <= 1 mm: {100 * np.mean(e <= 1):5.1f} %, median {np.median(e):.3f} mm"
             )
+            if log_b == 10:  # convergence of the budget, against a 20x longer run from the result
+                q_ref = solve_ref(t, q)
+                f, f_ref = np.asarray(obj(t, q)), np.asarray(obj(t, q_ref))
+                e_ref = tip_err_mm(emb, kn32, t, q_ref).max(1)
+                rel = (f - f_ref) / np.maximum(f_ref, 1e-12)
+                line += (
+                    f" | vs {20 * iters} more iters: objective within 1 %: {100 * np.mean(rel <= 0.01):5.1f} %"
+                    f" (median excess {100 * np.median(rel):.3f} %), ref tips <= 1 mm: {100 * np.mean(e_ref <= 1):5.1f} %,"
+                    f" of those ours <= 1 mm: {100 * np.mean(e[e_ref <= 1] <= 1):5.1f} %"
+                )
+            print(line)
 
 
 if __name__ == "__main__":
@@ -203,6 +226,7 @@ if __name__ == "__main__":
     ap.add_argument("--iters", type=int, default=None, help="LM iterations per solve")
     ap.add_argument("--n", type=int, default=500, help="parity: problems per target")
     ap.add_argument("--reps", type=int, default=20, help="chunk: timed repetitions (Mink: reps / 5)")
+    ap.add_argument("--damping", type=float, default=None, help="arm damping cost (chunk/parity: the paper's 1.0; gpu: 0.01)")
     ap.add_argument("--spread", type=float, default=0.02, help="gpu: start = goal + N(0, spread) rad on the arm")
     ap.add_argument("--max-log-batch", type=int, default=18, help="gpu: largest batch is 2**this")
     ap.add_argument("--parallel", action="store_true", help="chunk: every step from the chunk's start (vmapped)")
@@ -214,4 +238,4 @@ if __name__ == "__main__":
     elif a.mode == "parity":
         mode_parity(a.n, a.iters or 300)
     else:
-        mode_gpu(a.iters or 40, a.max_log_batch, a.spread)
+        mode_gpu(a.iters or 10, a.max_log_batch, a.spread, 0.01 if a.damping is None else a.damping)
