@@ -151,13 +151,13 @@ def mode_chunk(iters: int, reps: int, parallel: bool):
         )
 
 
-def mode_parity(n: int, iters: int):
+def mode_parity(n: int, iters: int, damping: float = 1.0):
     from tests.test_ik import mink_solve
 
     jax.config.update("jax_enable_x64", True)
-    print(f"# converged parity, float64: {n} random reachable problems per target, {iters} iterations both")
+    print(f"# converged parity, float64: {n} random reachable problems per target, {iters} iterations both, arm damping {damping:g}")
     for name in TARGETS:
-        emb, frames, kn, p = setup(name)
+        emb, frames, kn, p = setup(name, damping)
         rng = np.random.default_rng(1)
         kn64, p64 = ik.cast(kn, jnp.float64), ik.cast(p, jnp.float64)
         t, q0 = problems(emb, kn, rng, n, 0.3, jnp.float64)
@@ -236,6 +236,6 @@ if __name__ == "__main__":
     if a.mode == "chunk":
         mode_chunk(a.iters or 60, a.reps, a.parallel)
     elif a.mode == "parity":
-        mode_parity(a.n, a.iters or 300)
+        mode_parity(a.n, a.iters or 300, 1.0 if a.damping is None else a.damping)
     else:
         mode_gpu(a.iters or 10, a.max_log_batch, a.spread, 0.01 if a.damping is None else a.damping)
