@@ -10,6 +10,7 @@ from __future__ import annotations
 import types
 
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
@@ -163,6 +164,24 @@ def test_chunked_batches_equal_one_call(model, geom_ids):
     np.testing.assert_array_equal(np.asarray(o1), np.asarray(o2))
     with pytest.raises(ValueError, match="max_batch"):
         raster.MaskRenderer(model, geom_ids, "hand", max_batch=0)
+
+
+def test_traced_chunks_map_one_kernel(model, geom_ids):
+    """Inside jit, chunks run as one `lax.map` of the kernel: same masks as the eager chunks,
+    shared or per-image cameras, and a program whose size does not grow with the batch."""
+    rng = np.random.default_rng(15)
+    cases = [_random_case(rng) for _ in range(5)]
+    qs, Ts = np.stack([c[0] for c in cases]), np.stack([c[1] for c in cases])
+    r = raster.MaskRenderer(model, geom_ids, "hand", max_batch=2)
+    eager_m, eager_o = r.render(qs, Ts, K, H, W, return_overflow=True)
+    jit_m, jit_o = jax.jit(lambda q, T: r.render(q, T, K, H, W, return_overflow=True))(qs, Ts)
+    np.testing.assert_array_equal(np.asarray(jit_m), np.asarray(eager_m))
+    np.testing.assert_array_equal(np.asarray(jit_o), np.asarray(eager_o))
+    shared = jax.jit(lambda q: r.render(q, Ts[0], K, H, W))(qs)  # one camera for all
+    np.testing.assert_array_equal(np.asarray(shared), np.asarray(r.render(qs, Ts[0], K, H, W)))
+    hlo = lambda n: len(jax.jit(lambda q, T: r.render(q, T, K, H, W)).lower(
+        jnp.zeros((n, qs.shape[1])), jnp.broadcast_to(jnp.asarray(Ts[0]), (n, 4, 4))).as_text())
+    assert hlo(32) < 1.1 * hlo(4), "traced chunks must not unroll one kernel copy per chunk"
 
 
 def test_only_gripper_joints_matter(ours):

@@ -179,7 +179,9 @@ class MaskRenderer:
     simplify: fraction of each CAD mesh's triangles removed on the host before rendering
       (`mesh.simplify_mesh`, quadric decimation; 0 = exact, the default). Faster, at the
       accuracy cost documented in mesh.py (Franka + Robotiq at 0.75: IoU >= 0.99 vs MuJoCo).
-    max_batch: larger batches run in chunks of this many images, one jitted call each. Default
+    max_batch: larger batches run in chunks of this many images: one jitted call each when called
+      eagerly, one step of a `lax.map` when traced (inside jit, vmap or a solver loop: one copy
+      of the kernel, whatever the batch). Default
       4096 on GPU (bounds device memory: a few MB of intermediates per image at 224 x 224) and
       8 on CPU, where chunks that stay in cache are faster than one big call (Franka + Robotiq
       at 224 x 224, batch 64 on the 2-core machine: 1.7 ms per mask in chunks of 8, 4.5 ms as
@@ -307,7 +309,26 @@ class MaskRenderer:
         c = min(n, self.max_batch)
         # Spread chunks over devices only for eager calls: inside jit / shard_map the caller's
         # sharding decides placement.
-        devices = jax.local_devices() if n > c and _is_concrete(qpos) else []
+        eager = _is_concrete(qpos)
+        devices = jax.local_devices() if n > c and eager else []
+        if n > c and not eager:
+            # Traced (inside jit / vmap / a solver loop): one copy of the kernel mapped over the
+            # chunks (`lax.map`), not one copy per chunk — the compile stays the size of one
+            # chunk's kernel (a 50-episode calibration solve unrolled ~100 copies before).
+            k = -(-n // c)
+            pad = k * c - n
+            chunks = lambda x: (jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]) if pad else x).reshape(
+                (k, c) + x.shape[1:])
+            xs = (chunks(qpos), chunks(T_ee_cam) if cam_b else None, chunks(K) if K_b else None)
+
+            def one(args):
+                q_c, T_c, K_c = args
+                return core(q_c, T_ee_cam if T_c is None else T_c, K if K_c is None else K_c, znear)
+
+            m_k, o_k = jax.lax.map(one, xs)
+            masks = m_k.reshape((k * c, height, width))[:n].reshape(batch + (height, width))
+            overflow = o_k.reshape(k * c)[:n].reshape(batch)
+            return (masks, overflow) if return_overflow else masks
         outs = []
         for i in range(0, n, c):
             pick = lambda x, batched: x[i:i + c] if batched else x
