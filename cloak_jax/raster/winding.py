@@ -32,8 +32,9 @@ a generous budget costs nothing on views that need fewer crossings.
 Three paths, chosen per batch by `lax.cond` (same pixels either way): if every vertex of every
 image lies in front of the near plane, nothing is clipped or cut, so vertices are projected once
 and steps 2-3 reduce to gathers. Otherwise (the Robotiq's base reaches behind its camera) only
-the faces that straddle the near plane can be cut: they are compacted into `cut_slots` per image,
-or, if some image has more, every face is processed.
+the faces that straddle the near plane can be cut: those of the whole batch (their union; in a
+wrist camera the same few dozen faces in every view) are compacted into `cut_slots`, or, if there
+are more, every face is processed.
 
 Layout, flagged because it breaks the "write it unbatched, vmap it" habit: the kernel takes the
 batch as the *last* (minor) axis, [v, 3, b]. Every stage gathers rows (a vertex, a face) from
@@ -131,17 +132,16 @@ def winding_masks(
         return paint(pu[e0], pv[e0], pu[e1], pv[e1], w_edge, w_edge != 0)
 
     def clipped(face_idx, face_ok):
-        # Near-plane path over candidate faces face_idx [c, b] (per image; face_ok masks
-        # padding). Clip points of the silhouette candidates and of the candidate faces' edges
-        # come from one array op, so the cut segment of a face and the silhouette edge it meets
-        # share an endpoint bit-exactly (else a row could slip through the joint).
+        # Near-plane path over candidate faces face_idx [c] (shared by the batch; face_ok [c, 1]
+        # masks padding). Clip points of the silhouette candidates and of the candidate faces'
+        # edges come from one array op, so the cut segment of a face and the silhouette edge it
+        # meets share an endpoint bit-exactly (else a row could slip through the joint). Every
+        # gather takes whole rows (contiguous b-vectors): indices are the same for all images.
         c = face_idx.shape[0]
-        fe = topo.face_edges[face_idx]  # [c, b, 3]
-        cut_ev = topo.edge_verts[jnp.concatenate([fe[..., 0], fe[..., 1], fe[..., 2]])]
-        take = lambda x, i: jnp.take_along_axis(x, i, axis=0)
-        # Silhouette candidates: row gathers (static ids); cut faces' edges: per-image ids.
+        fe = topo.face_edges[face_idx]  # [c, 3]
+        cut_ev = topo.edge_verts[jnp.concatenate([fe[:, 0], fe[:, 1], fe[:, 2]])]  # [3c, 2]
         xa, ya, za, xb, yb, zb = (
-            jnp.concatenate([x[ends], take(x, cut_ev[..., k])])
+            jnp.concatenate([x[ends], x[cut_ev[:, k]]])
             for k, ends in ((0, e0), (1, e1)) for x in (X, Y, Z))  # [s + 3c, b]
         a_in, b_in = za >= znear, zb >= znear
         crosses = a_in != b_in
@@ -156,11 +156,13 @@ def winding_masks(
 
         # 3. Near-plane cut of each front face: from the clip point of the edge that leaves
         # the visible side to the clip point of the edge that enters it (the face's direction).
-        fv = topo.faces[face_idx]  # [c, b, 3]
-        fin = [take(v_in, fv[..., k]) for k in range(3)]
+        # A candidate face the near plane does not cut in some image has no leaving / entering
+        # edge there: no segment.
+        fv = topo.faces[face_idx]  # [c, 3]
+        fin = [v_in[fv[:, k]] for k in range(3)]  # [c, b]
         leave = [fin[k] & ~fin[(k + 1) % 3] for k in range(3)]
         enter = [~fin[k] & fin[(k + 1) % 3] for k in range(3)]
-        cut_on = (face_ok & take(front, topo.face_patch[face_idx])
+        cut_on = (face_ok & front[topo.face_patch[face_idx]]
                   & (leave[0] | leave[1] | leave[2])
                   & (enter[0] | enter[1] | enter[2]))
 
@@ -179,24 +181,23 @@ def winding_masks(
 
     def all_faces(_):
         n_t = topo.faces.shape[0]
-        idx = jnp.broadcast_to(jnp.arange(n_t, dtype=jnp.int32)[:, None], (n_t, X.shape[1]))
-        return clipped(idx, jnp.ones(idx.shape, bool))
+        return clipped(jnp.arange(n_t, dtype=jnp.int32), jnp.ones((n_t, 1), bool))
 
     def near_plane(_):
         if not cut_slots:
             return all_faces(None)
-        # Faces the near plane cuts (some vertex in front, some behind): usually a few
-        # hundred; compacted into cut_slots per image, or all faces if any image has more.
+        # Faces the near plane cuts in some image of the batch (some vertex in front, some
+        # behind): usually the same few dozen in every view; compacted into cut_slots, or all
+        # faces if the batch's union has more.
         fin = [v_in[topo.faces[:, k]] for k in range(3)]
-        straddle = (fin[0] | fin[1] | fin[2]) & ~(fin[0] & fin[1] & fin[2])  # [t, b]
-        n_cut = jnp.sum(straddle, axis=0)
+        straddle = jnp.any((fin[0] | fin[1] | fin[2]) & ~(fin[0] & fin[1] & fin[2]), axis=1)  # [t]
+        n_cut = jnp.sum(straddle)
 
         def compact(_):
-            idx = jax.vmap(lambda m: jnp.nonzero(m, size=cut_slots, fill_value=0)[0])(
-                straddle.T).T.astype(jnp.int32)  # [c, b]
-            return clipped(idx, jnp.arange(cut_slots)[:, None] < n_cut[None])
+            idx = jnp.nonzero(straddle, size=cut_slots, fill_value=0)[0].astype(jnp.int32)  # [c]
+            return clipped(idx, (jnp.arange(cut_slots) < n_cut)[:, None])
 
-        return jax.lax.cond(jnp.max(n_cut) <= cut_slots, compact, all_faces, None)
+        return jax.lax.cond(n_cut <= cut_slots, compact, all_faces, None)
 
     return jax.lax.cond(jnp.all(v_in), unclipped, near_plane, None)
 
@@ -236,7 +237,12 @@ def _paint_segments(u0, v0, u1, v1, w, on, *, height: int, width: int, budget: i
     slope = (u1 - u0) / jnp.where(v1 != v0, v1 - v0, 1.0)
     packed = jnp.stack([u0, v0, slope, (r_first - start).astype(dtype),
                         (w * jnp.where(v1 > v0, 1, -1)).astype(dtype)], axis=-1)  # [n, b, 5]
-    packed, end_b = packed.transpose(1, 0, 2), end.T  # [b, n, 5], [b, n]
+    packed = packed.transpose(1, 0, 2)  # [b, n, 5]
+    # Slot j belongs to the last non-empty segment starting at or before j: scatter each
+    # non-empty segment's id to its first slot, then a running max along the slots (one scatter
+    # of n and log2(k) fused maxima, instead of a log2(n)-step binary search per slot).
+    seg_ids = jnp.arange(count.shape[0], dtype=jnp.int32)
+    first_b = jnp.where(count > 0, start, jnp.iinfo(jnp.int32).max).T  # [b, n]; empty: dropped
 
     # 6. Difference array per image (column `width` is a sink right of every pixel centre);
     # column-major int16 (|winding| <= front layers), running sum down axis 0 (an associative
@@ -248,9 +254,9 @@ def _paint_segments(u0, v0, u1, v1, w, on, *, height: int, width: int, budget: i
     def crossings_into(k: int):
         def branch(_):
             slots = jnp.arange(k, dtype=jnp.int32)
-            owner = jax.vmap(lambda e: jnp.searchsorted(e, slots, side="right", method="scan"))(
-                end_b)  # [b, k]
-            owner = jnp.minimum(owner, end_b.shape[1] - 1)
+            marks = jax.vmap(lambda f: jnp.zeros((k,), jnp.int32).at[f].max(seg_ids, mode="drop"))(
+                first_b)  # [b, k]: segment id at its first slot, 0 elsewhere
+            owner = jax.lax.associative_scan(jnp.maximum, marks, axis=1)  # [b, k]
             seg = jnp.take_along_axis(packed, owner[..., None], axis=1)  # [b, k, 5]
             su0, sv0, sslope, row_off, sign = (seg[..., i] for i in range(5))
             row = slots + row_off.astype(jnp.int32)  # r_first + (j - start)
