@@ -131,25 +131,34 @@ def winding_masks(
         # Every vertex is in front of the near plane: no clip points, no cut segments.
         return paint(pu[e0], pv[e0], pu[e1], pv[e1], w_edge, w_edge != 0)
 
-    def clipped(face_idx, face_ok):
+    def clipped(face_idx, face_ok, sil_idx=None, sil_ok=None):
         # Near-plane path over candidate faces face_idx [c] (shared by the batch; face_ok [c, 1]
-        # masks padding). Clip points of the silhouette candidates and of the candidate faces'
-        # edges come from one array op, so the cut segment of a face and the silhouette edge it
-        # meets share an endpoint bit-exactly (else a row could slip through the joint). Every
-        # gather takes whole rows (contiguous b-vectors): indices are the same for all images.
+        # masks padding) and the silhouette candidates sil_idx [d] that the near plane cuts in
+        # some image (None: all of them; sil_ok [d] masks padding; the others are wholly in
+        # front or behind in every image and need no clip point). Clip points of those
+        # candidates and of the candidate faces' edges come from one array op, so the cut segment
+        # of a face and the silhouette edge it meets share an endpoint bit-exactly (else a row
+        # could slip through the joint). Every gather takes whole rows (contiguous b-vectors):
+        # indices are the same for all images.
         c = face_idx.shape[0]
         fe = topo.face_edges[face_idx]  # [c, 3]
         cut_ev = topo.edge_verts[jnp.concatenate([fe[:, 0], fe[:, 1], fe[:, 2]])]  # [3c, 2]
+        s0, s1 = (e0, e1) if sil_idx is None else (e0[sil_idx], e1[sil_idx])
         xa, ya, za, xb, yb, zb = (
             jnp.concatenate([x[ends], x[cut_ev[:, k]]])
-            for k, ends in ((0, e0), (1, e1)) for x in (X, Y, Z))  # [s + 3c, b]
+            for k, ends in ((0, s0), (1, s1)) for x in (X, Y, Z))  # [d + 3c, b]
         a_in, b_in = za >= znear, zb >= znear
         crosses = a_in != b_in
         t = jnp.where(crosses, (znear - za) / jnp.where(crosses, zb - za, 1.0), 0.0)
         cu, cv = project(xa + t * (xb - xa), ya + t * (yb - ya), jnp.full_like(za, znear),
                          crosses)  # on the near plane where the edge crosses it
-        n_s = w_edge.shape[0]
-        cus, cvs, ai, bi = cu[:n_s], cv[:n_s], a_in[:n_s], b_in[:n_s]
+        n_s, n_d = w_edge.shape[0], s0.shape[0]
+        cus, cvs = cu[:n_d], cv[:n_d]
+        if sil_idx is not None:  # back to all candidates' rows (rows not cut: never read)
+            to = jnp.where(sil_ok, sil_idx, n_s)
+            cus = jnp.zeros((n_s,) + cus.shape[1:], cus.dtype).at[to].set(cus, mode="drop")
+            cvs = jnp.zeros((n_s,) + cvs.shape[1:], cvs.dtype).at[to].set(cvs, mode="drop")
+        ai, bi = v_in[e0], v_in[e1]  # [s, b]
         au, av = jnp.where(ai, pu[e0], cus), jnp.where(ai, pv[e0], cvs)
         bu, bv = jnp.where(bi, pu[e1], cus), jnp.where(bi, pv[e1], cvs)
         edge_on = (ai | bi) & (w_edge != 0)
@@ -169,8 +178,8 @@ def winding_masks(
         def pick(flags, vals):  # the value of the (single) flagged edge of each face
             return jnp.where(flags[0], vals[0], jnp.where(flags[1], vals[1], vals[2]))
 
-        ecu = [cu[n_s + k * c:n_s + (k + 1) * c] for k in range(3)]
-        ecv = [cv[n_s + k * c:n_s + (k + 1) * c] for k in range(3)]
+        ecu = [cu[n_d + k * c:n_d + (k + 1) * c] for k in range(3)]
+        ecv = [cv[n_d + k * c:n_d + (k + 1) * c] for k in range(3)]
         cat = lambda x, y: jnp.concatenate([x, y])
         return paint(cat(au, pick(leave, ecu)), cat(av, pick(leave, ecv)),
                      cat(bu, pick(enter, ecu)), cat(bv, pick(enter, ecv)),
@@ -191,13 +200,16 @@ def winding_masks(
         # faces if the batch's union has more.
         fin = [v_in[topo.faces[:, k]] for k in range(3)]
         straddle = jnp.any((fin[0] | fin[1] | fin[2]) & ~(fin[0] & fin[1] & fin[2]), axis=1)  # [t]
-        n_cut = jnp.sum(straddle)
+        sil_cut = jnp.any(v_in[e0] != v_in[e1], axis=1)  # [s] candidates the near plane cuts
+        n_cut, n_sil = jnp.sum(straddle), jnp.sum(sil_cut)
 
         def compact(_):
             idx = jnp.nonzero(straddle, size=cut_slots, fill_value=0)[0].astype(jnp.int32)  # [c]
-            return clipped(idx, (jnp.arange(cut_slots) < n_cut)[:, None])
+            sidx = jnp.nonzero(sil_cut, size=cut_slots, fill_value=0)[0].astype(jnp.int32)  # [c]
+            ok = jnp.arange(cut_slots) < n_cut
+            return clipped(idx, ok[:, None], sidx, jnp.arange(cut_slots) < n_sil)
 
-        return jax.lax.cond(n_cut <= cut_slots, compact, all_faces, None)
+        return jax.lax.cond((n_cut <= cut_slots) & (n_sil <= cut_slots), compact, all_faces, None)
 
     return jax.lax.cond(jnp.all(v_in), unclipped, near_plane, None)
 
