@@ -15,6 +15,7 @@ import pytest
 from jax import enable_x64
 
 from cloak_jax import ik, robots
+from mj_reference import frame_reference
 
 FRAMES_SRC2TRG_COST = np.array([[1, 1, 1, 0.05, 0.05, 0.05], [1, 1, 1, 0.05, 0.05, 0.05], [0, 0, 0, 0.1, 0.1, 0.1]])
 
@@ -145,14 +146,8 @@ def test_frame_jacobians_match_mujoco(name):
         (kn64,) = _f64(kn)
         f = jax.jit(ik.frames)(_mjx64(emb), kn64, jnp.asarray(q0))
         d.qpos[:] = q0
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
         for k, (kind, nm) in enumerate(frames):
-            jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-            if kind == "site":
-                mujoco.mj_jacSite(m, d, jp, jr, m.site(nm).id)
-            else:
-                mujoco.mj_jacBody(m, d, jp, jr, m.body(nm).id)
+            _, _, jp, jr = frame_reference(m, d, kind, nm)
             np.testing.assert_allclose(np.asarray(f.jacp[k]), jp, atol=1e-10)
             np.testing.assert_allclose(np.asarray(f.jacr[k]), jr, atol=1e-10)
 

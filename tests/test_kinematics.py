@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from cloak_jax import kinematics, robots
+from mj_reference import frame_reference
 
 N_CONFIGS = 1000
 POS_TOL = 1e-5  # m
@@ -161,18 +162,9 @@ def test_chain_frames_match_mujoco_and_mjx(name):
             pos, rot, jp, jr = map(np.asarray, f(ch, jnp.asarray(q)))
             P = fk(jnp.asarray(q))
             d.qpos[:] = q
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
             for k, (kind, nm) in enumerate(frames):
-                Jp, Jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-                if kind == "site":
-                    i = m.site(nm).id
-                    ref_p, ref_R, mjx_p = d.site_xpos[i], d.site_xmat[i].reshape(3, 3), np.asarray(P.site_xpos[i])
-                    mujoco.mj_jacSite(m, d, Jp, Jr, i)
-                else:
-                    i = m.body(nm).id
-                    ref_p, ref_R, mjx_p = d.xpos[i], d.xmat[i].reshape(3, 3), np.asarray(P.xpos[i])
-                    mujoco.mj_jacBody(m, d, Jp, Jr, i)
+                ref_p, ref_R, Jp, Jr = frame_reference(m, d, kind, nm)
+                mjx_p = np.asarray(P.site_xpos[m.site(nm).id] if kind == "site" else P.xpos[m.body(nm).id])
                 np.testing.assert_allclose(pos[k], ref_p, atol=1e-10)
                 np.testing.assert_allclose(rot[k], ref_R, atol=1e-10)
                 np.testing.assert_allclose(jp[k], Jp, atol=1e-10)
