@@ -1,16 +1,20 @@
 """Silhouette Calibration throughput: episodes/s of the batched, sharded Nelder–Mead solve.
 
-    # pseudo-GT masks of synthetic episodes (made here once, ~3 MB; see --save-masks):
+    # score maps + pseudo-GT masks of synthetic episodes (made here once, ~6 MB; see --save-masks):
     python experiments/bench_calibration.py --masks out/calibration_masks.npz --batches 64 256 1024
-    # make that file from a calibrate.py synthetic cache (frames -> pseudo-GT, host side):
+    # the same with the pose-adapted rounds off (the paper's fixed target), in the same run:
+    python experiments/bench_calibration.py --masks out/calibration_masks.npz --batches 1024 --adapt-rounds 2 0
+    # make that file from a calibrate.py synthetic cache (frames -> score maps, host side):
     python experiments/bench_calibration.py --save-masks out/calibration_masks.npz --cache /tmp/syn50.pkl
     # without a file: targets are our own masks at random +-1 cm / +-5 deg poses (oracle)
     python experiments/bench_calibration.py --batches 8 64
 
-Times `calibrate_episodes(..., masks=...)` — the optimisation alone (the pseudo-GT is a cheap
-median/std reduction done once per episode) — with the default `CalibrationOptions` (DROID
-crop, soft IoU at supersample 2, adaptive Nelder–Mead, 2 restarts) at 180 x 320. The episode
-masks are tiled to each batch size; every episode starts from the nominal pose. Reports compile
+Times the optimisation alone (the score maps are a cheap median/std reduction done once per
+episode): `calibrate_scores` on the file's score maps — every round, the pose-adapted ones
+included — or, for a file with masks only or the oracle, `calibrate_episodes(..., masks=...)`
+(one round: a given target is not adapted), with the default `CalibrationOptions` (DROID
+crop, soft IoU at supersample 2, adaptive Nelder–Mead, 2 restarts) at 180 x 320. The episodes
+are tiled to each batch size; every episode starts from the nominal pose. Reports compile
 time (first call) separately from the steady-state time (second call), episodes/s, and the
 median number of loss evaluations (= rendered masks, each at 2x2 supersampling of the crop) per
 episode. Goal (issue 6): the paper's ~95k episodes in <= 30 min on one H100, i.e. >= 53 episodes/s.
@@ -32,7 +36,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cloak_jax import robots  # noqa: E402
-from cloak_jax.calibration import CalibrationOptions, calibrate_episodes, pseudo_gt_mask  # noqa: E402
+from cloak_jax.calibration import (  # noqa: E402
+    CalibrationOptions, calibrate_episodes, calibrate_scores, pseudo_gt_mask, score_maps)
 from cloak_jax.calibration.synthetic import perturb  # noqa: E402
 from cloak_jax.raster import mask_renderer  # noqa: E402
 
@@ -44,14 +49,17 @@ def save_masks(cache: str, path: str) -> None:
     opts = CalibrationOptions()
     H, W = eps[0].frames.shape[1:3]
     crop = opts.crop_for(H, W)
-    masks = []
+    masks, med, std, n_open = [], [], [], []
     for e in eps:
         n = len(e.frames)
-        m, _ = pseudo_gt_mask(jnp.asarray(e.frames), jnp.asarray(e.gripper), jnp.ones(n, bool), crop, opts.tau_open)
-        masks.append(np.asarray(m))
+        args = jnp.asarray(e.frames), jnp.asarray(e.gripper), jnp.ones(n, bool), crop, opts.tau_open
+        masks.append(np.asarray(pseudo_gt_mask(*args)[0]))
+        m, s, c = score_maps(*args)
+        med.append(np.asarray(m)), std.append(np.asarray(s)), n_open.append(int(c))
     np.savez_compressed(path, masks=np.stack(masks), K=eps[0].K, T_init=np.stack([e.T_ee_cam_init for e in eps]),
-                        T_true=np.stack([e.T_ee_cam_true for e in eps]))
-    print(f"wrote {path}: {len(masks)} pseudo-GT masks {H} x {W}")
+                        T_true=np.stack([e.T_ee_cam_true for e in eps]), med=np.stack(med), std=np.stack(std),
+                        n_open=np.array(n_open))
+    print(f"wrote {path}: {len(masks)} pseudo-GT masks and score maps {H} x {W}")
 
 
 def main() -> None:
@@ -62,14 +70,19 @@ def main() -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[8, 64])
     p.add_argument("--height", type=int, default=180)
     p.add_argument("--width", type=int, default=320)
+    p.add_argument("--adapt-rounds", type=int, nargs="+", default=[CalibrationOptions().pgt_adapt_rounds],
+                   help="pgt_adapt_rounds values to time (score-map files only)")
     a = p.parse_args()
     if a.save_masks:
         save_masks(a.cache, a.save_masks)
         return
     emb = robots.load("franka_robotiq")
+    scores = None
     if a.masks:
         d = np.load(a.masks)
         masks, K, T_init = d["masks"], d["K"], d["T_init"]
+        if "med" in d:
+            scores = d["med"], d["std"], d["n_open"]
     else:
         H, W = a.height, a.width
         K = emb.wrist_camera.K(H, W)
@@ -81,23 +94,30 @@ def main() -> None:
         T_init = np.broadcast_to(emb.wrist_camera.T_ee_cam, (16, 4, 4))
     E0, H, W = masks.shape
     dev = jax.devices()[0]
+    what = "score maps (pseudo-GT rounds)" if scores is not None else ("pseudo-GT masks" if a.masks else "oracle masks")
     print(f"device: {dev.device_kind} x{jax.local_device_count()} ({jax.default_backend()}), jax {jax.__version__}; "
-          f"{E0} target masks {H} x {W} ({'pseudo-GT' if a.masks else 'oracle'}); options: {CalibrationOptions()}")
-    print("| episodes per call | compile s | solve s | episodes/s | loss evals / episode (median) |")
-    print("|---:|---:|---:|---:|---:|")
+          f"{E0} episodes {H} x {W}, targets from {what}; options: {CalibrationOptions()}")
+    print("| adapted rounds | episodes per call | compile s | solve s | episodes/s | loss evals / episode (median) |")
+    print("|---:|---:|---:|---:|---:|---:|")
     frames = np.zeros((4, H, W, 3), np.uint8)  # unused (masks= override); only validated
-    for B in a.batches:
-        idx = np.arange(B) % E0
-        eps = [(frames, np.zeros(4, np.float32))] * B
-        kw = dict(masks=masks[idx], min_open_frames=1)
-        t = time.perf_counter()
-        calibrate_episodes(emb, eps, K, T_init[idx], **kw)
-        first = time.perf_counter() - t
-        t = time.perf_counter()
-        res = calibrate_episodes(emb, eps, K, T_init[idx], **kw)
-        dt = time.perf_counter() - t
-        evals = np.median([r.n_evals for r in res])
-        print(f"| {B} | {first - dt:.1f} | {dt:.2f} | {B / dt:,.1f} | {evals:.0f} |", flush=True)
+    for rounds in (a.adapt_rounds if scores is not None else [0]):
+        for B in a.batches:
+            idx = np.arange(B) % E0
+            if scores is not None:
+                med, std, n_open = scores
+                run = lambda: calibrate_scores(emb, med[idx], std[idx], n_open[idx], K, T_init[idx], (H, W),  # noqa: E731
+                                               pgt_adapt_rounds=rounds)
+            else:
+                eps = [(frames, np.zeros(4, np.float32))] * B
+                run = lambda: calibrate_episodes(emb, eps, K, T_init[idx], masks=masks[idx], min_open_frames=1)  # noqa: E731
+            t = time.perf_counter()
+            run()
+            first = time.perf_counter() - t
+            t = time.perf_counter()
+            res = run()
+            dt = time.perf_counter() - t
+            evals = np.median([r.n_evals for r in res])
+            print(f"| {rounds} | {B} | {first - dt:.1f} | {dt:.2f} | {B / dt:,.1f} | {evals:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

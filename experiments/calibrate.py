@@ -6,10 +6,11 @@
     python experiments/calibrate.py --episodes 'ep_*.npz' --out out/calibration
 
 Writes `table.jsonl` (one row per episode: episode_index, T_ee_cam_xyz, T_ee_cam_quat_wxyz, loss,
-iterations, loss_evals, converged, outlier, status — the training reader's calibration table),
-`summary.json` (counts, outlier thresholds, timing, episodes/s, loss evaluations per episode, and
-with known truth the pose-error and IoU statistics and the pseudo-GT's own IoU with the true
-mask inside the crop) and `figure.png` (frame | mask at the
+iterations, loss_evals, converged, outlier, status, pgt_quantiles — the training reader's
+calibration table), `summary.json` (counts, outlier thresholds, timing, episodes/s, loss
+evaluations per episode, and with known truth the pose-error and IoU statistics and the
+pseudo-GT's own IoU with the true mask inside the crop, for the paper's rule and for the
+pose-adapted target the last round fitted) and `figure.png` (frame | mask at the
 initial pose | pseudo-GT | mask at the optimised pose, for the first `--figure` episodes).
 Episodes are calibrated in batches of `--batch` (each batch one sharded solve over all local
 devices) with a progress bar; the 1 % outlier filter runs over all episodes at the end.
@@ -65,17 +66,19 @@ def subsample(ep: Episode, max_frames: int) -> tuple[np.ndarray, np.ndarray]:
     return ep.frames[idx], ep.gripper[idx]
 
 
-def pseudo_gt_iou(eps, T_true_masks, options: CalibrationOptions, max_frames: int) -> np.ndarray:
-    """IoU of each episode's pseudo-GT (as `calibrate_episodes` builds it) with the true mask,
-    inside the crop: how good the target is, independent of the solver."""
+def pseudo_gt_iou(eps, T_true_masks, options: CalibrationOptions, max_frames: int, quantiles=None) -> np.ndarray:
+    """IoU of each episode's pseudo-GT (as `calibrate_episodes` builds it; at the paper's quantiles
+    or, given one pair per episode, e.g. the results' `pgt_quantiles`, at those) with the true
+    mask, inside the crop: how good the target is, independent of the solver."""
     H, W = eps[0].frames.shape[1:3]
     crop = options.crop_for(H, W)
     fn = jax.jit(functools.partial(pseudo_gt_mask, crop=crop, **options.pseudo_gt_kwargs()))
     cm = np.asarray(crop.as_mask(H, W))
     out = []
-    for e, mt in zip(eps, T_true_masks):
+    for i, (e, mt) in enumerate(zip(eps, T_true_masks)):
         f, g = subsample(e, max_frames)
-        m = np.asarray(fn(jnp.asarray(f), jnp.asarray(g, jnp.float32), jnp.ones(len(f), bool))[0])
+        q = jnp.asarray((0.5, 0.5) if quantiles is None else quantiles[i], jnp.float32)
+        m = np.asarray(fn(jnp.asarray(f), jnp.asarray(g, jnp.float32), jnp.ones(len(f), bool), quantiles=q)[0])
         t = mt & cm
         out.append((m & t).sum() / max((m | t).sum(), 1))
     return np.array(out)
@@ -116,6 +119,9 @@ def accuracy(emb, eps, results, options: CalibrationOptions | None = None, max_f
     if options is not None:
         pg = pseudo_gt_iou([e for e, _ in pairs], mt, options, max_frames)
         out["pseudo_gt"] = dict(iou_in_crop=stats(pg), iou_in_crop_min=float(pg.min()))
+        if options.pgt_adapt_rounds:  # the target the last round fitted
+            pa = pseudo_gt_iou([e for e, _ in pairs], mt, options, max_frames, [r.pgt_quantiles for _, r in pairs])
+            out["pseudo_gt_adapted"] = dict(iou_in_crop=stats(pa), iou_in_crop_min=float(pa.min()))
     return out
 
 
@@ -142,10 +148,11 @@ def report_lines(summary: dict, n_ok: int, n_eps: int) -> list[str]:
             f"| calibrated | {fmt(acc['translation_mm'], 'mm')} | {fmt(acc['rotation_deg'], 'deg')} "
             f"| {acc['iou']['median']:.3f} / {acc['iou_min']:.3f} |",
         ]
-        pg = summary["accuracy"].get("pseudo_gt")
-        if pg:
-            lines.append(f"pseudo-GT IoU with the true mask inside the crop: median "
-                         f"{pg['iou_in_crop']['median']:.3f}, min {pg['iou_in_crop_min']:.3f}")
+        for key, what in (("pseudo_gt", "paper's median rule"), ("pseudo_gt_adapted", "pose-adapted, last round")):
+            pg = summary["accuracy"].get(key)
+            if pg:
+                lines.append(f"pseudo-GT ({what}) IoU with the true mask inside the crop: median "
+                             f"{pg['iou_in_crop']['median']:.3f}, min {pg['iou_in_crop_min']:.3f}")
     return lines
 
 

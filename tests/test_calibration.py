@@ -11,14 +11,15 @@ import sys
 import textwrap
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from cloak_jax import robots
-from cloak_jax.calibration import (CalibrationOptions, CalibrationResult, Crop, calibrate_episode,
-                                   calibrate_episodes, flag_outliers, pose_errors, pseudo_gt_mask,
-                                   write_table)
+from cloak_jax.calibration import (CalibrationOptions, CalibrationResult, Crop, adapt_quantiles, calibrate_episode,
+                                   calibrate_episodes, calibrate_scores, flag_outliers, mask_from_scores,
+                                   pose_errors, pseudo_gt_mask, score_maps, write_table)
 from cloak_jax.calibration.pseudo_gt import closing, components_touching, opening, otsu_threshold, refine_mask
 from cloak_jax.calibration.synthetic import perturb
 from cloak_jax.raster import mask_renderer
@@ -299,6 +300,80 @@ def test_sharded_over_four_devices_matches_one(emb, tmp_path):
     np.testing.assert_allclose(four, np.stack([r.T_ee_cam for r in one]), atol=1e-5)
 
 
+def test_adapt_quantiles_is_the_best_pair_of_its_grid():
+    """The histogram / 2-D prefix-sum search returns a pair whose mask's IoU with the reference
+    equals the best of a brute-force search over the same grid (with Otsu on, too)."""
+    rng = np.random.default_rng(0)
+    h, w, bins = 12, 20, 16
+    med = jnp.asarray(rng.uniform(0, 255, (h, w)), jnp.float32)
+    std = jnp.asarray(rng.uniform(0, 40, (h, w)), jnp.float32)
+    ref = jnp.asarray((np.asarray(med) < 90) & (np.asarray(std) < 25) | (rng.uniform(size=(h, w)) < 0.05))
+    levels = np.arange(1, bins + 1) / bins
+    for otsu in ((), ("intensity",)):
+        def iou(qa, qs):
+            m = np.asarray(mask_from_scores(med, std, (qa, qs), otsu=otsu))
+            return (m & np.asarray(ref)).sum() / max((m | np.asarray(ref)).sum(), 1)
+        brute = max(iou(a, b) for a in levels for b in levels)
+        qa, qs = jax.jit(lambda m, s, r: adapt_quantiles(m, s, r, otsu=otsu, bins=bins))(med, std, ref)
+        assert float(qa) in levels and float(qs) in levels
+        assert iou(float(qa), float(qs)) == pytest.approx(brute, abs=1e-6), otsu
+    # the paper's rule is the grid point (0.5, 0.5) of the same family
+    np.testing.assert_array_equal(np.asarray(mask_from_scores(med, std)),
+                                  (np.asarray(med) < np.median(np.asarray(med))) & (np.asarray(std) < np.median(np.asarray(std))))
+
+
+def test_pseudo_gt_splits_into_score_maps_and_mask():
+    rng = np.random.default_rng(1)
+    frames, truth = _three_region_scene(rng)
+    crop = Crop(0, 30, 0, 60)
+    args = jnp.asarray(frames), jnp.zeros(len(frames)), jnp.ones(len(frames), bool), crop
+    med, std, cnt = score_maps(*args)
+    assert med.shape == std.shape == (30, 60) and int(cnt) == len(frames)
+    for q in ((0.5, 0.5), (0.3, 0.7)):
+        np.testing.assert_array_equal(np.asarray(pseudo_gt_mask(*args, quantiles=q)[0]),
+                                      np.asarray(mask_from_scores(med, std, q)))
+    with pytest.raises(ValueError, match="quantiles must be"):
+        mask_from_scores(med, std, (0.0, 0.5))
+    with pytest.raises(ValueError, match="pgt_adapt_rounds"):
+        CalibrationOptions(pgt_adapt_rounds=-1)
+
+
+def _scores_with_gripper(emb, T, K, rng):
+    """Score maps of a gripper (dark, rigid) at pose T on a background whose intensity and std
+    are independent noise: half the background passes each median, a quarter passes both."""
+    m = _mask(emb, T, K)
+    med = np.where(m, 20.0, rng.uniform(40, 200, m.shape))
+    std = np.where(m, 2.0, rng.uniform(5, 60, m.shape))
+    return med.astype(np.float32), std.astype(np.float32), m
+
+
+def test_pose_adapted_rounds_fix_the_median_rule(emb):
+    """The gripper covers ~15 % of this crop, so the paper's fixed medians let a quarter of the
+    background through; re-picking the quantiles against our mask at the current pose removes
+    it, and the pose found is closer to the truth."""
+    rng = np.random.default_rng(7)
+    K = emb.wrist_camera.K(H, W)
+    T0 = emb.wrist_camera.T_ee_cam
+    truths = [perturb(T0, rng, 0.006, 3.0) for _ in range(5)]
+    med, std, true = (np.stack(a) for a in zip(*[_scores_with_gripper(emb, T, K, rng) for T in truths]))
+    paper = np.asarray(mask_from_scores(jnp.asarray(med[0]), jnp.asarray(std[0])))
+    assert (paper & true[0]).sum() / (paper | true[0]).sum() < 0.6  # the fixed rule's target is poor
+    n_open = np.full(5, 12)
+    fixed = calibrate_scores(emb, med, std, n_open, K, T0, (H, W), pgt_adapt_rounds=0, **FAST)
+    adapted = calibrate_scores(emb, med, std, n_open, K, T0, (H, W), pgt_adapt_rounds=2, **FAST)
+    assert all(r.pgt_quantiles == (0.5, 0.5) for r in fixed)
+    for r, m, s, t in zip(adapted, med, std, true):
+        target = np.asarray(mask_from_scores(jnp.asarray(m), jnp.asarray(s), r.pgt_quantiles))
+        assert (target & t).sum() / (target | t).sum() > 0.9, r.pgt_quantiles
+        assert r.pgt_quantiles[0] < 0.5  # the gripper's share of the crop, not half of it
+    def iou(rs):  # our mask at the found pose vs at the true pose
+        return np.array([(_mask(emb, r.T_ee_cam, K) & t).sum() / (_mask(emb, r.T_ee_cam, K) | t).sum()
+                         for r, t in zip(rs, true)])
+    a, f = iou(adapted), iou(fixed)  # measured: adapted 0.977-0.989, fixed 0.67-0.97 (median 0.954)
+    assert a.min() > 0.97 and a.min() > f.min(), (a, f)
+    assert np.median(a) > np.median(f) + 0.02, (a, f)
+
+
 # ----------------------------------------------------------------------------- bad input, outliers, table
 
 
@@ -369,7 +444,8 @@ def test_table_rows_round_trip(tmp_path):
 
 def test_figure_shows_the_pseudo_gt_the_solver_fitted(monkeypatch):
     """calibration_panels builds its pseudo-GT panel with the same refinements as the solver's
-    target (the CalibrationOptions' pgt_* fields), not with pseudo_gt_mask's defaults."""
+    target (the CalibrationOptions' pgt_* fields) and the result's adapted quantiles, not with
+    pseudo_gt_mask's defaults."""
     from cloak_jax import robots
     from cloak_jax.calibration import figure
 
@@ -387,6 +463,7 @@ def test_figure_shows_the_pseudo_gt_the_solver_fitted(monkeypatch):
     frames = rng.integers(0, 255, (4, 90, 160, 3), dtype=np.uint8)
     T = np.asarray(emb.wrist_camera.T_ee_cam)
     panel = figure.calibration_panels(emb, frames, np.zeros(4), emb.wrist_camera.K(90, 160), T, T,
-                                      options=opts)
+                                      options=opts, quantiles=(0.25, 0.75))
     assert panel.shape == (90, 4 * 160, 3)
+    np.testing.assert_array_equal(seen.pop("quantiles"), [0.25, 0.75])
     assert seen == opts.pseudo_gt_kwargs()

@@ -1,8 +1,9 @@
 """Silhouette Calibration: per-episode wrist-camera extrinsics from the episode's own frames.
 
-Public entry points: `calibrate_episode`, `calibrate_episodes`, `flag_outliers`,
-`pseudo_gt_mask` (the paper's median rule plus optional refinements: `otsu_threshold`,
-`refine_mask`), `Crop`, `write_table`, `CalibrationOptions`, `CalibrationResult`; synthetic ground-truth
+Public entry points: `calibrate_episode`, `calibrate_episodes`, `calibrate_scores` (the same
+from precomputed score maps), `flag_outliers`, `pseudo_gt_mask` (the paper's median rule plus
+optional refinements: `otsu_threshold`, `refine_mask`; its parts `score_maps`,
+`mask_from_scores`, and `adapt_quantiles` for the pose-adapted rounds), `Crop`, `write_table`, `CalibrationOptions`, `CalibrationResult`; synthetic ground-truth
 episodes in `cloak_jax.calibration.synthetic`.
 """
 
@@ -11,24 +12,37 @@ from cloak_jax.calibration.calibrate import (
     CalibrationResult,
     calibrate_episode,
     calibrate_episodes,
+    calibrate_scores,
     flag_outliers,
     pose_errors,
     pose_from_params,
     write_table,
 )
-from cloak_jax.calibration.pseudo_gt import Crop, otsu_threshold, pseudo_gt_mask, refine_mask
+from cloak_jax.calibration.pseudo_gt import (
+    Crop,
+    adapt_quantiles,
+    mask_from_scores,
+    otsu_threshold,
+    pseudo_gt_mask,
+    refine_mask,
+    score_maps,
+)
 
 __all__ = [
     "CalibrationOptions",
     "CalibrationResult",
     "Crop",
+    "adapt_quantiles",
     "calibrate_episode",
     "calibrate_episodes",
+    "calibrate_scores",
     "flag_outliers",
+    "mask_from_scores",
     "otsu_threshold",
     "pose_errors",
     "pose_from_params",
     "pseudo_gt_mask",
     "refine_mask",
+    "score_maps",
     "write_table",
 ]

@@ -34,7 +34,7 @@ from jaxtyping import Array, Float
 
 from cloak_jax import transforms as tf
 from cloak_jax.calibration import pseudo_gt as _pgt
-from cloak_jax.calibration.pseudo_gt import Crop, pseudo_gt_mask
+from cloak_jax.calibration.pseudo_gt import Crop
 from cloak_jax.nelder_mead import nelder_mead_batch
 from cloak_jax.robots import Embodiment
 
@@ -53,6 +53,12 @@ class CalibrationOptions:
     pgt_open_px: int = _pgt.DEFAULT_OPEN_PX  # k x k opening of the mask (0 = off)
     pgt_close_px: int = _pgt.DEFAULT_CLOSE_PX  # k x k closing of the mask (0 = off)
     pgt_border_sides: str = _pgt.DEFAULT_BORDER_SIDES  # keep components touching these crop sides ("tblr"; "" = off)
+    # pose-adapted pseudo-GT (pseudo_gt module doc): after the first solve, re-pick each episode's
+    # two score quantiles by IoU with our mask at its pose and solve again, this many times
+    pgt_adapt_rounds: int = 2  # 0 = the paper's fixed median rule only
+    pgt_adapt_bins: int = _pgt.DEFAULT_ADAPT_BINS  # quantile grid 1/bins ... 1
+    pgt_adapt_step: float = 0.5  # adapted rounds start near the answer: simplex step x this, restart_max_iter iterations
+    pgt_adapt_restarts: int = 2  # restarts after each adapted round's first stage (round 0: `restarts`)
     max_iter: int = 300  # Nelder–Mead iterations (2 loss evaluations each, +6 per shrink)
     step_mm: float = 4.0  # initial simplex step, translation (mm)
     step_deg: float = 2.0  # initial simplex step, rotation (deg)
@@ -71,11 +77,24 @@ class CalibrationOptions:
         otsu = self.pgt_otsu
         otsu = [s.strip() for s in otsu.split(",") if s.strip()] if isinstance(otsu, str) else otsu
         object.__setattr__(self, "pgt_otsu", tuple(otsu))
+        if not (isinstance(self.pgt_adapt_rounds, int) and self.pgt_adapt_rounds >= 0):
+            raise ValueError(f"pgt_adapt_rounds must be an int >= 0 (0 = the paper's rule only), got {self.pgt_adapt_rounds!r}")
+        if not (isinstance(self.pgt_adapt_restarts, int) and self.pgt_adapt_restarts >= 0):
+            raise ValueError(f"pgt_adapt_restarts must be an int >= 0, got {self.pgt_adapt_restarts!r}")
+        if not 0.0 < float(self.pgt_adapt_step) <= 1.0:
+            raise ValueError(f"pgt_adapt_step must be in (0, 1] (a fraction of step_mm / step_deg), got {self.pgt_adapt_step!r}")
+        if not (isinstance(self.pgt_adapt_bins, int) and self.pgt_adapt_bins >= 2):
+            raise ValueError(f"pgt_adapt_bins must be an int >= 2 (the quantile grid 1/bins ... 1), got {self.pgt_adapt_bins!r}")
+
+    def mask_kwargs(self) -> dict:
+        """Keyword arguments of `pseudo_gt.mask_from_scores` (Otsu and mask-level refinements)."""
+        return dict(otsu=self.pgt_otsu, open_px=self.pgt_open_px, close_px=self.pgt_close_px,
+                    border_sides=self.pgt_border_sides)
 
     def pseudo_gt_kwargs(self) -> dict:
-        """Keyword arguments of `pseudo_gt_mask` for these options (crop excluded)."""
-        return dict(tau_open=self.tau_open, otsu=self.pgt_otsu, open_px=self.pgt_open_px,
-                    close_px=self.pgt_close_px, border_sides=self.pgt_border_sides)
+        """Keyword arguments of `pseudo_gt_mask` for these options (crop excluded; the quantiles
+        are the paper's unless an adapted pair is passed, e.g. a result's `pgt_quantiles`)."""
+        return dict(tau_open=self.tau_open, **self.mask_kwargs())
 
     def crop_for(self, height: int, width: int) -> Crop:
         crop = self.crop or Crop.fraction(height, width, top=0.6, left=0.25)
@@ -93,6 +112,7 @@ class CalibrationResult:
     n_open_frames: int
     status: str  # "ok" or the reason the episode was not calibrated
     outlier: bool = False  # set by `flag_outliers`
+    pgt_quantiles: tuple = _pgt.PAPER_QUANTILES  # (q_int, q_std) of the target last fitted
 
     def row(self, episode_index: int | None = None) -> dict:
         """One table row (JSON-ready): pose as xyz + quat_wxyz, loss, iterations, flags."""
@@ -103,6 +123,7 @@ class CalibrationResult:
             loss=float(self.loss), iterations=int(self.n_iter), loss_evals=int(self.n_evals),
             converged=bool(self.converged), n_open_frames=int(self.n_open_frames),
             outlier=bool(self.outlier), status=self.status,
+            pgt_quantiles=[round(float(v), 6) for v in self.pgt_quantiles],
         )
         return row
 
@@ -185,58 +206,84 @@ def _coverage(renderer, qpos, T, K, height, width, s: int):
 # ----------------------------------------------------------------------------- the batched solve
 
 
-def _solve_shard(renderer, q_open, T0, K, gt, *, height, width, opts: CalibrationOptions):
-    """Nelder–Mead for a shard of episodes: T0 [E, 4, 4], K [E, 3, 3], gt [E, H, W] (the crop).
+def _solve_shard(renderer, q_open, T0, K, gt, med, std, *, height, width, opts: CalibrationOptions):
+    """Nelder–Mead for a shard of episodes: T0 [E, 4, 4], K [E, 3, 3], gt [E, H, W] (the crop's
+    round-0 target), med / std [E, H, W] (its score maps, for the pose-adapted rounds).
 
-    Stage 1 runs `n_starts` simplices per episode side by side (the first at the initial pose,
-    the others displaced by +-step along random axes) and keeps each episode's best; then
-    `restarts` fresh simplices, each half the previous size, around the best point so far (a
-    `fori_loop`: compile time does not grow with `restarts`).
+    One round: `n_starts` simplices per episode side by side (the first at the round's start,
+    the others displaced by +-step along random axes), each episode's best kept, then `restarts`
+    fresh simplices, each half the previous size, around the best point so far. Round 0 fits gt
+    from the initial pose; each of the `pgt_adapt_rounds` further rounds re-picks the episode's
+    score quantiles against our mask at the current pose (`pseudo_gt.adapt_quantiles`) and
+    fits that target from the current pose, with simplices `pgt_adapt_step` times as large, a
+    first stage of `restart_max_iter` iterations and `pgt_adapt_restarts` restarts (it starts
+    close to the answer). Rounds and restarts are `fori_loop`s: compile time
+    does not grow with either. Returns (T [E, 4, 4], loss, converged, iterations, evaluations,
+    quantiles [E, 2] of the last round's target).
     """
     E = T0.shape[0]
     S = opts.n_starts
 
-    def make_loss(target, T0s, Ks):
+    def make_loss(target):
         def loss_at(x, idx):  # x [M, 6] for problems idx [M] -> [M]
-            T = pose_from_params(x, T0s[idx])
+            T = pose_from_params(x, rep(T0)[idx])
             q = jnp.broadcast_to(q_open, (x.shape[0],) + q_open.shape)
-            cov = _coverage(renderer, q, T, Ks[idx], height, width, opts.supersample)
-            return 1.0 - iou_in_crop(cov, target[idx], 1.0)
+            cov = _coverage(renderer, q, T, rep(K)[idx], height, width, opts.supersample)
+            return 1.0 - iou_in_crop(cov, rep(target)[idx], 1.0)
 
-        def loss(x):  # [B, 6] -> [B]
-            T = pose_from_params(x, T0s)
-            q = jnp.broadcast_to(q_open, (x.shape[0],) + q_open.shape)
-            cov = _coverage(renderer, q, T, Ks, height, width, opts.supersample)
-            return 1.0 - iou_in_crop(cov, target, 1.0)
+        def loss(x):  # [S * E, 6] or [E, 6] -> the same length
+            return loss_at(x, jnp.arange(x.shape[0]))
         loss.at = loss_at
         return loss
 
     step = jnp.array([opts.step_mm] * 3 + [opts.step_deg] * 3, jnp.float32)
+    rep = lambda a: jnp.concatenate([a] * S, axis=0) if S > 1 else a  # noqa: E731  start-major copies
+
     def nm(loss, x0, step, max_iter):
         return nelder_mead_batch(loss, x0, step, max_iter, opts.xatol, opts.fatol, opts.adaptive,
                                  f_at=loss.at, shrink_capacity=opts.shrink_capacity)
-    # stage 1: S starts per episode, flattened to S * E problems (start-major)
     offsets = jnp.zeros((S, 6), jnp.float32)
     if S > 1:
         signs = jax.random.rademacher(jax.random.key(opts.seed), (S - 1, 6), jnp.float32)
         offsets = offsets.at[1:].set(signs * step)
-    x0 = jnp.broadcast_to(offsets[:, None], (S, E, 6)).reshape(S * E, 6)
-    rep = lambda a: jnp.concatenate([a] * S, axis=0)  # noqa: E731
-    res = nm(make_loss(rep(gt), rep(T0), rep(K)), x0, step, opts.max_iter)
-    fun = res.fun.reshape(S, E)
-    best = jnp.argmin(fun, axis=0)
-    pick = lambda a: a.reshape((S, E) + a.shape[1:])[best, jnp.arange(E)]  # noqa: E731
-    state = (pick(res.x), pick(res.fun), pick(res.converged),
-             res.n_iter.reshape(S, E).sum(0), res.n_evals.reshape(S, E).sum(0))
-    loss = make_loss(gt, T0, K)
+    mask_kw = opts.mask_kwargs()
+    adapt = jax.vmap(lambda m, s, r: _pgt.adapt_quantiles(m, s, r, otsu=mask_kw["otsu"], bins=opts.pgt_adapt_bins))
+    target_at = jax.vmap(lambda m, s, qa, qs: _pgt.mask_from_scores(m, s, (qa, qs), **mask_kw))
 
-    def restart(r, st):
-        x, _, _, n_iter, n_evals = st
-        res = nm(loss, x, step * 0.5 ** (r + 1).astype(jnp.float32), opts.restart_max_iter)
-        return res.x, res.fun, res.converged, n_iter + res.n_iter, n_evals + res.n_evals
+    def one_round(rnd, st):
+        x, _, _, n_iter, n_evals, target, quant = st
+        if opts.pgt_adapt_rounds:  # round 0 keeps gt and the paper's quantiles
+            def adapted(_):
+                q = jnp.broadcast_to(q_open, (E,) + q_open.shape)
+                ref = renderer.render(q, pose_from_params(x, T0), K, height, width)
+                qa, qs = adapt(med, std, ref)
+                return target_at(med, std, qa, qs), jnp.stack([qa, qs], axis=-1)
+            target, quant = jax.lax.cond(rnd > 0, adapted, lambda _: (target, quant), None)
+        loss = make_loss(target)
+        first = rnd == 0
+        rstep = step * jnp.where(first, 1.0, opts.pgt_adapt_step)
+        x0 = (offsets[:, None] * jnp.where(first, 1.0, opts.pgt_adapt_step) + x[None]).reshape(S * E, 6)
+        res = nm(loss, x0, rstep, jnp.where(first, opts.max_iter, opts.restart_max_iter))
+        fun = res.fun.reshape(S, E)
+        best = jnp.argmin(fun, axis=0)
+        pick = lambda a: a.reshape((S, E) + a.shape[1:])[best, jnp.arange(E)]  # noqa: E731
+        st = (pick(res.x), pick(res.fun), pick(res.converged),
+              n_iter + res.n_iter.reshape(S, E).sum(0), n_evals + res.n_evals.reshape(S, E).sum(0))
 
-    x, fun, conv, n_iter, n_evals = jax.lax.fori_loop(0, opts.restarts, restart, state)
-    return pose_from_params(x, T0), fun, conv, n_iter, n_evals
+        def restart(r, st):  # one simplex per episode: `loss` at E points is the first copy's
+            x, _, _, n_iter, n_evals = st
+            res = nm(loss, x, rstep * 0.5 ** (r + 1).astype(jnp.float32), opts.restart_max_iter)
+            return res.x, res.fun, res.converged, n_iter + res.n_iter, n_evals + res.n_evals
+
+        n_restarts = opts.restarts if not opts.pgt_adapt_rounds else jnp.where(first, opts.restarts, opts.pgt_adapt_restarts)
+        st = jax.lax.fori_loop(0, n_restarts, restart, st)
+        return st + (target, quant)
+
+    zeros = jnp.zeros(E, jnp.int32)
+    init = (jnp.zeros((E, 6), jnp.float32), jnp.ones(E, jnp.float32), jnp.zeros(E, bool), zeros, zeros, gt,
+            jnp.broadcast_to(jnp.asarray(_pgt.PAPER_QUANTILES, jnp.float32), (E, 2)))
+    x, fun, conv, n_iter, n_evals, _, quant = jax.lax.fori_loop(0, 1 + opts.pgt_adapt_rounds, one_round, init)
+    return pose_from_params(x, T0), fun, conv, n_iter, n_evals, quant
 
 
 @functools.lru_cache(maxsize=32)
@@ -245,23 +292,33 @@ def _compiled_solver(renderer, height: int, width: int, opts: CalibrationOptions
     mesh = Mesh(np.array(devices), ("episodes",))
     solve = functools.partial(_solve_shard, renderer, height=height, width=width, opts=opts)
     return jax.jit(_shard_map(
-        solve, mesh=mesh, in_specs=(P(), P("episodes"), P("episodes"), P("episodes")),
-        out_specs=(P("episodes"),) * 5, check_vma=False))
+        solve, mesh=mesh, in_specs=(P(),) + (P("episodes"),) * 5,
+        out_specs=(P("episodes"),) * 6, check_vma=False))
 
 
-def _sharded_solve(renderer, q_open, T0, K, gt, H, W, opts):
+def _sharded_solve(renderer, q_open, T0, K, gt, med, std, H, W, opts):
     """Shard the episode axis over all local devices (padding to a multiple of their count)."""
     devices = tuple(jax.local_devices())
     E = len(T0)
     pad = (-E) % len(devices)
     if pad:  # repeat the last episode; its duplicate results are dropped
-        T0, K, gt = (np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in (T0, K, gt))
-    # the pseudo-GT options do not enter the solve: one compiled solver for all of them
-    solver_opts = dataclasses.replace(opts, **{f.name: f.default for f in dataclasses.fields(CalibrationOptions)
-                                               if f.name.startswith("pgt_")})
+        T0, K, gt, med, std = (np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in (T0, K, gt, med, std))
+    # Without adapted rounds the pseudo-GT options do not enter the solve (its target is given):
+    # one compiled solver for all of them.
+    solver_opts = opts
+    if not opts.pgt_adapt_rounds:
+        solver_opts = dataclasses.replace(opts, **{f.name: f.default for f in dataclasses.fields(CalibrationOptions)
+                                                   if f.name.startswith("pgt_")} | dict(pgt_adapt_rounds=0))
     fn = _compiled_solver(renderer, H, W, solver_opts, devices)
-    out = fn(q_open, jnp.asarray(T0, jnp.float32), jnp.asarray(K, jnp.float32), jnp.asarray(gt))
+    out = fn(q_open, jnp.asarray(T0, jnp.float32), jnp.asarray(K, jnp.float32), jnp.asarray(gt),
+             jnp.asarray(med, jnp.float32), jnp.asarray(std, jnp.float32))
     return [np.asarray(o)[:E] for o in out]
+
+
+@functools.partial(jax.jit, static_argnames=("crop", "tau_open"))
+def _batch_score_maps(frames, grip, valid, crop: Crop, tau_open: float):
+    """`pseudo_gt.score_maps` of each episode: med, std [E, ch, cw], open-frame counts [E]."""
+    return jax.vmap(lambda f, g, v: _pgt.score_maps(f, g, v, crop, tau_open))(frames, grip, valid)
 
 
 def _options(options: CalibrationOptions | None, kw: dict) -> CalibrationOptions:
@@ -304,13 +361,6 @@ def calibrate_episodes(
     if C != 3:
         raise ValueError(f"frames must be [N, H, W, 3] RGB uint8, got trailing shape {(H, W, C)}")
     crop = opts.crop_for(H, W)
-    K = np.broadcast_to(np.asarray(K, np.float64), (E, 3, 3)).copy()
-    T0 = np.broadcast_to(np.asarray(T_ee_cam_init, np.float64), (E, 4, 4)).copy()
-    from cloak_jax.raster import check_intrinsics, check_rigid, mask_renderer
-
-    check_rigid(T0, "T_ee_cam_init")
-    for k in K:
-        check_intrinsics(k, H, W)
 
     # Host-side validation per episode, then pad to a common length with a validity mask.
     status = ["ok"] * E
@@ -331,14 +381,55 @@ def calibrate_episodes(
             continue
         frames[i, : len(f)], grip[i, : len(g)], valid[i, : len(f)] = f, g, True
 
-    gt, n_open = jax.jit(jax.vmap(functools.partial(pseudo_gt_mask, crop=crop, **opts.pseudo_gt_kwargs())))(
-        jnp.asarray(frames), jnp.asarray(grip), jnp.asarray(valid))
-    gt, n_open = np.asarray(gt), np.asarray(n_open)
+    med, std, n_open = (np.asarray(a) for a in _batch_score_maps(
+        jnp.asarray(frames), jnp.asarray(grip), jnp.asarray(valid), crop, opts.tau_open))
+    return calibrate_scores(embodiment, med, std, n_open, K, T_ee_cam_init, (H, W), opts, masks=masks, status=status)
+
+
+def calibrate_scores(
+    embodiment: Embodiment,
+    med,
+    std,
+    n_open,
+    K,
+    T_ee_cam_init,
+    image_size: tuple[int, int],
+    options: CalibrationOptions | None = None,
+    masks=None,
+    status: Sequence[str] | None = None,
+    **kw,
+) -> list[CalibrationResult]:
+    """Calibrate from precomputed score maps (`pseudo_gt.score_maps` of each episode, e.g. made in
+    a data pipeline): med, std [E, ch, cw] inside the options' crop of an image of `image_size`
+    (H, W), n_open [E] open-frame counts; K [3, 3] or [E, 3, 3]; T_ee_cam_init [4, 4] or
+    [E, 4, 4]. `calibrate_episodes` is this after computing the maps from frames; `masks` and
+    `status` (a per-episode reason not to calibrate, "ok" otherwise) as there."""
+    opts = _options(options, kw)
+    H, W = image_size
+    crop = opts.crop_for(H, W)
+    ch, cw = crop.bottom - crop.top, crop.right - crop.left
+    med, std, n_open = np.asarray(med, np.float32), np.asarray(std, np.float32), np.asarray(n_open).reshape(-1)
+    E = len(n_open)
+    if med.shape != (E, ch, cw) or std.shape != (E, ch, cw):
+        raise ValueError(f"score maps must be [E, ch, cw] = {(E, ch, cw)} (the crop {crop} of {H} x {W}); "
+                         f"got med {med.shape}, std {std.shape}")
+    K = np.broadcast_to(np.asarray(K, np.float64), (E, 3, 3)).copy()
+    T0 = np.broadcast_to(np.asarray(T_ee_cam_init, np.float64), (E, 4, 4)).copy()
+    from cloak_jax.raster import check_intrinsics, check_rigid, mask_renderer
+
+    check_rigid(T0, "T_ee_cam_init")
+    for k in K:
+        check_intrinsics(k, H, W)
+    status = ["ok"] * E if status is None else list(status)
+    gt = np.zeros((E, H, W), bool)
+    gt[:, crop.top:crop.bottom, crop.left:crop.right] = np.asarray(jax.jit(jax.vmap(
+        lambda m, s: _pgt.mask_from_scores(m, s, **opts.mask_kwargs())))(med, std)) & (n_open > 0)[:, None, None]
     if masks is not None:
         masks = np.asarray(masks, bool)
         if masks.shape != (E, H, W):
             raise ValueError(f"masks must be [E, H, W] = {(E, H, W)}, got {masks.shape}")
         gt = masks & np.asarray(crop.as_mask(H, W))
+        opts = dataclasses.replace(opts, pgt_adapt_rounds=0)  # a given target has no scores to adapt
     for i in range(E):
         if status[i] != "ok":
             continue
@@ -356,7 +447,6 @@ def calibrate_episodes(
     q_open = jnp.asarray(embodiment.qpos(embodiment.arm_home(), 0.0), jnp.float32)
     # The loss lives inside the crop, so render only the crop: the same pixels (pixel-centre rule)
     # with the principal point moved by the crop's corner.
-    ch, cw = crop.bottom - crop.top, crop.right - crop.left
     K_crop = K[idx].copy()
     K_crop[:, 0, 2] -= crop.left
     K_crop[:, 1, 2] -= crop.top
@@ -364,11 +454,12 @@ def calibrate_episodes(
     # Solve a fixed-size batch (bad episodes replaced by copies of a good one, results dropped)
     # so every call with E episodes reuses one compiled solver.
     fill = np.concatenate([np.arange(len(idx)), np.zeros(E - len(idx), int)])
-    T_opt, loss, conv, n_iter, n_evals = _sharded_solve(
-        renderer, q_open, T0[idx][fill], K_crop[fill], gt_crop[fill], ch, cw, opts)
+    T_opt, loss, conv, n_iter, n_evals, quant = _sharded_solve(
+        renderer, q_open, T0[idx][fill], K_crop[fill], gt_crop[fill], med[idx][fill], std[idx][fill], ch, cw, opts)
     for j, i in enumerate(idx):
         results[i] = CalibrationResult(np.asarray(T_opt[j], np.float64), float(loss[j]), bool(conv[j]),
-                                       int(n_iter[j]), int(n_evals[j]), int(n_open[i]), "ok")
+                                       int(n_iter[j]), int(n_evals[j]), int(n_open[i]), "ok",
+                                       pgt_quantiles=tuple(float(v) for v in quant[j]))
     return results
 
 

@@ -27,14 +27,18 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
 
 
 def calibration_panels(embodiment: Embodiment, frames, gripper, K, T_init, T_opt, T_true=None,
-                       options: CalibrationOptions | None = None) -> np.ndarray:
-    """uint8 [H, 4 W, 3]: raw frame | mask at T_init | pseudo-GT | mask at T_opt."""
+                       options: CalibrationOptions | None = None, quantiles=(0.5, 0.5)) -> np.ndarray:
+    """uint8 [H, 4 W, 3]: raw frame | mask at T_init | pseudo-GT | mask at T_opt.
+
+    `quantiles`: the score quantiles of the target the solver fitted last (a result's
+    `pgt_quantiles`; (0.5, 0.5) is the paper's rule)."""
     opts = options or CalibrationOptions()
     frames, gripper = np.asarray(frames), np.asarray(gripper, np.float32)
     n, H, W, _ = frames.shape
     crop = opts.crop_for(H, W)
     crop_mask = np.asarray(crop.as_mask(H, W))
     gt, _ = pseudo_gt_mask(jnp.asarray(frames), jnp.asarray(gripper), jnp.ones(n, bool), crop,
+                           quantiles=jnp.asarray(quantiles, jnp.float32),
                            **opts.pseudo_gt_kwargs())  # the same target the solver fitted
     gt = np.asarray(gt)
     r = mask_renderer(embodiment)
@@ -52,7 +56,8 @@ def calibration_panels(embodiment: Embodiment, frames, gripper, K, T_init, T_opt
     panels = [
         _label(raw, "frame"),
         _label(overlay(raw, m0, _ORANGE), f"initial  IoU {iou(m0):.3f}"),
-        _label(overlay(raw, gt, _CYAN), "pseudo-GT"),
+        _label(overlay(raw, gt, _CYAN), "pseudo-GT" if tuple(quantiles) == (0.5, 0.5)
+               else f"pseudo-GT q {quantiles[0]:.2f}/{quantiles[1]:.2f}"),
         _label(overlay(raw, m1, _MAGENTA), f"optimised  IoU {iou(m1):.3f}"),
     ]
     if T_true is not None:
@@ -74,7 +79,7 @@ def save_calibration_figure(path, embodiment: Embodiment, episodes, results, T_t
         Ki = ep.K if K is None else K
         Tt = None if T_true is None else T_true[i]
         rows.append(calibration_panels(embodiment, frames, gripper, Ki, ep.T_ee_cam_init, res.T_ee_cam, Tt,
-                                       options))
+                                       options, res.pgt_quantiles))
     fig = np.concatenate(rows, axis=0)
     if not cv2.imwrite(str(path), cv2.cvtColor(fig, cv2.COLOR_RGB2BGR)):
         raise OSError(f"could not write {path}")

@@ -36,6 +36,19 @@ what the calibration uses unless told otherwise):
   Off by default: on the benchmark episodes the false positives are mostly attached to the
   fingers (they pass the filter), and after an opening cuts thin gripper parts it drops them.
 
+**Pose-adapted quantiles** (`adapt_quantiles`; used by the calibration's rounds after the first,
+``CalibrationOptions.pgt_adapt_rounds``): the paper's rule is the point (0.5, 0.5) of a family
+of masks "below the q_int quantile of the intensity and below the q_std quantile of the std".
+The median is right only when the gripper's share of the crop and of the dark pixels happens to
+suit it; on the 50 synthetic benchmark episodes the best pair per episode (chosen against the
+true mask) ranges over q_int 0.20–0.60 and q_std 0.25–0.90 and lifts the pseudo-GT's IoU with
+the true mask in the crop from 0.870 to 0.963 (medians). The truth is unknown, but after a first
+solve our own mask at the estimated pose is a close stand-in: `adapt_quantiles` picks the pair
+whose mask best matches it (IoU), and the calibration fits that target again. Two numbers per
+episode are all the estimate chooses, so the target cannot copy the estimate's pose error; the
+pixels are still decided by the episode's scores. Picked against the round-1 estimates the
+pairs give pseudo-GT IoU 0.961 (oracle 0.963; measured 2026-12-14, docs/benchmarks.md).
+
 All of it is pure and fixed-shape (histograms with a fixed bin count, morphology as
 `reduce_window`, components as a flood fill by dilation constrained to the mask in a
 `while_loop`), so it jits and vmaps over episodes.
@@ -62,6 +75,8 @@ DEFAULT_OTSU: tuple[str, ...] = ()  # the paper's exact rule; ("intensity", "std
 DEFAULT_OPEN_PX = 0
 DEFAULT_CLOSE_PX = 0
 DEFAULT_BORDER_SIDES = ""
+PAPER_QUANTILES = (0.5, 0.5)  # (q_int, q_std): below the spatial median of both scores
+DEFAULT_ADAPT_BINS = 128  # quantile grid of `adapt_quantiles`: 1/128 ... 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,6 +207,108 @@ def refine_mask(
 # ----------------------------------------------------------------------------- the mask
 
 
+def score_maps(
+    frames: UInt8[Array, "n h w 3"],
+    gripper: Float[Array, " n"],
+    valid: Bool[Array, " n"],
+    crop: Crop,
+    tau_open: float = 0.1,
+) -> tuple[Float[Array, "ch cw"], Float[Array, "ch cw"], Array]:
+    """The two per-pixel scores inside the crop over the open frames (g < tau_open, valid):
+    (temporal median of the grayscale intensity [ch, cw], its temporal std [ch, cw], number of
+    open frames). Pure, fixed shape; with no open frame both maps are 0 and the count is 0."""
+    n = frames.shape[0]
+    use = valid & (gripper < tau_open)
+    gray = jnp.einsum("nhwc,c->nhw", frames[:, crop.top:crop.bottom, crop.left:crop.right].astype(jnp.float32), _LUMA)
+    ch, cw = gray.shape[1:]
+    g = gray.reshape(n, -1)  # n p
+    cnt = jnp.sum(use)
+    med = jnp.where(cnt > 0, _masked_median(g, use), 0.0)
+    wts = use.astype(jnp.float32)[:, None]
+    mean = jnp.sum(g * wts, axis=0) / jnp.maximum(cnt, 1)
+    std = jnp.sqrt(jnp.sum(((g - mean) ** 2) * wts, axis=0) / jnp.maximum(cnt, 1))
+    return med.reshape(ch, cw), std.reshape(ch, cw), cnt
+
+
+def _otsu_names(otsu) -> tuple[str, ...]:
+    otsu = tuple(s.strip() for s in otsu.split(",") if s.strip()) if isinstance(otsu, str) else tuple(otsu)
+    bad = set(otsu) - set(SCORES)
+    if bad:
+        raise ValueError(f"otsu must name scores among {SCORES}, got {otsu}")
+    return otsu
+
+
+def _otsu_ok(med, std, otsu: tuple[str, ...]) -> Bool[Array, "ch cw"]:
+    ok = jnp.ones(med.shape, bool)
+    if "intensity" in otsu:
+        ok = ok & (med < otsu_threshold(med))
+    if "std" in otsu:
+        ok = ok & (std < otsu_threshold(std))
+    return ok
+
+
+def check_quantiles(quantiles) -> None:
+    """Raise unless `quantiles` is a pair in (0, 1] (concrete values only)."""
+    try:
+        q = [float(v) for v in quantiles]
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        return  # traced (inside the solver): its values come from `adapt_quantiles`
+    if len(q) != 2 or not all(0.0 < v <= 1.0 for v in q):
+        raise ValueError(f"quantiles must be (q_intensity, q_std), each in (0, 1]; got {quantiles!r} "
+                         "((0.5, 0.5) is the paper's median rule)")
+
+
+def mask_from_scores(
+    med: Float[Array, "ch cw"],
+    std: Float[Array, "ch cw"],
+    quantiles=PAPER_QUANTILES,
+    *,
+    otsu: tuple[str, ...] = DEFAULT_OTSU,
+    open_px: int = DEFAULT_OPEN_PX,
+    close_px: int = DEFAULT_CLOSE_PX,
+    border_sides: str = DEFAULT_BORDER_SIDES,
+) -> Bool[Array, "ch cw"]:
+    """The crop's mask from its score maps: below the `quantiles` = (q_int, q_std) spatial
+    quantiles of both scores ((0.5, 0.5): the paper's median rule), below the Otsu split of the
+    scores named in `otsu`, then the mask-level refinements. Pure; quantiles may be traced."""
+    check_quantiles(quantiles)
+    otsu = _otsu_names(otsu)
+    q_int, q_std = quantiles
+    m = (med < jnp.quantile(med, q_int)) & (std < jnp.quantile(std, q_std)) & _otsu_ok(med, std, otsu)
+    return refine_mask(m, open_px, close_px, border_sides)
+
+
+def adapt_quantiles(
+    med: Float[Array, "ch cw"],
+    std: Float[Array, "ch cw"],
+    ref: Bool[Array, "ch cw"],
+    *,
+    otsu: tuple[str, ...] = DEFAULT_OTSU,
+    bins: int = DEFAULT_ADAPT_BINS,
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """The quantile pair (q_int, q_std), each on the grid 1/bins, 2/bins, ..., 1, whose score mask
+    (`mask_from_scores` before the mask-level refinements) has the highest IoU with `ref`.
+
+    `ref` is the model's mask at the current pose estimate (the pose-adapted pseudo-GT, module
+    doc). Every pair of the grid is scored at once: each pixel falls in the cell (a, b) of the
+    first grid levels its scores pass, so a pair's mask is a 2-D prefix of the cells and its
+    intersection and size are 2-D cumulative sums of two (bins + 1)^2 histograms.
+    O(pixels + bins^2); pure, vmaps over episodes. Ties go to the smallest quantiles."""
+    otsu = _otsu_names(otsu)
+    levels = jnp.arange(1, bins + 1, dtype=jnp.float32) / bins
+    m, s = med.reshape(-1), std.reshape(-1)
+    # passes level k of a score iff score < threshold_k iff k >= (number of thresholds <= score)
+    ia = jnp.searchsorted(jnp.quantile(m, levels), m, side="right")
+    ib = jnp.searchsorted(jnp.quantile(s, levels), s, side="right")
+    ia = jnp.where(_otsu_ok(med, std, otsu).reshape(-1), ia, bins)  # fails Otsu: in no mask
+    r = ref.reshape(-1).astype(jnp.float32)
+    cells = jnp.zeros((2, bins + 1, bins + 1), jnp.float32).at[:, ia, ib].add(jnp.stack([r, jnp.ones_like(r)]))
+    inter, size = jnp.cumsum(jnp.cumsum(cells, axis=1), axis=2)[:, :bins, :bins]
+    iou = inter / jnp.maximum(size + jnp.sum(r) - inter, 1.0)
+    k = jnp.argmax(iou.reshape(-1))
+    return levels[k // bins], levels[k % bins]
+
+
 def pseudo_gt_mask(
     frames: UInt8[Array, "n h w 3"],
     gripper: Float[Array, " n"],
@@ -199,6 +316,7 @@ def pseudo_gt_mask(
     crop: Crop,
     tau_open: float = 0.1,
     *,
+    quantiles=PAPER_QUANTILES,
     otsu: tuple[str, ...] = DEFAULT_OTSU,
     open_px: int = DEFAULT_OPEN_PX,
     close_px: int = DEFAULT_CLOSE_PX,
@@ -206,33 +324,16 @@ def pseudo_gt_mask(
 ) -> tuple[Bool[Array, "h w"], Array]:
     """(M_gt [H, W] bool, number of open frames used). Pure; jit/vmap over episodes.
 
-    The paper's rule (below the spatial median of both scores), then the refinements of the
-    module doc: `otsu` (scores that must also lie below their Otsu split; () = the paper's exact
-    rule), `open_px`, `close_px` and `border_sides` (0, 0, "" = off), all computed in the crop.
-    M_gt is False outside the crop. With no usable open frame the mask is all False and the
-    count is 0 (the caller flags the episode).
+    The paper's rule (below the spatial median of both scores; `quantiles` = (q_int, q_std)
+    other than (0.5, 0.5) moves the two thresholds, e.g. to the pair `adapt_quantiles` chose),
+    then the refinements of the module doc: `otsu` (scores that must also lie below their Otsu
+    split; () = the paper's exact rule), `open_px`, `close_px` and `border_sides` (0, 0, "" =
+    off), all computed in the crop. M_gt is False outside the crop. With no usable open frame
+    the mask is all False and the count is 0 (the caller flags the episode).
     """
-    otsu = tuple(s.strip() for s in otsu.split(",") if s.strip()) if isinstance(otsu, str) else tuple(otsu)
-    bad = set(otsu) - set(SCORES)
-    if bad:
-        raise ValueError(f"otsu must name scores among {SCORES}, got {otsu}")
-    n, h, w, _ = frames.shape
-    use = valid & (gripper < tau_open)
-    gray = jnp.einsum("nhwc,c->nhw", frames.astype(jnp.float32), _LUMA)
-    g = gray[:, crop.top:crop.bottom, crop.left:crop.right].reshape(n, -1)  # n p
-    cnt = jnp.sum(use)
-    med = _masked_median(g, use)
-    wts = use.astype(jnp.float32)[:, None]
-    mean = jnp.sum(g * wts, axis=0) / jnp.maximum(cnt, 1)
-    std = jnp.sqrt(jnp.sum(((g - mean) ** 2) * wts, axis=0) / jnp.maximum(cnt, 1))
-    # "below the median of each score": the spatial median over the crop's pixels
-    m_int = med < jnp.median(med)
-    m_std = std < jnp.median(std)
-    if "intensity" in otsu:
-        m_int = m_int & (med < otsu_threshold(med))
-    if "std" in otsu:
-        m_std = m_std & (std < otsu_threshold(std))
-    inside = (m_int & m_std & (cnt > 0)).reshape(crop.bottom - crop.top, crop.right - crop.left)
-    inside = refine_mask(inside, open_px, close_px, border_sides)
+    h, w = frames.shape[1:3]
+    med, std, cnt = score_maps(frames, gripper, valid, crop, tau_open)
+    inside = mask_from_scores(med, std, quantiles, otsu=otsu, open_px=open_px, close_px=close_px,
+                              border_sides=border_sides) & (cnt > 0)
     full = jnp.zeros((h, w), bool).at[crop.top:crop.bottom, crop.left:crop.right].set(inside)
     return full, cnt
