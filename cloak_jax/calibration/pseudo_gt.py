@@ -46,8 +46,10 @@ the true mask in the crop from 0.870 to 0.963 (medians). The truth is unknown, b
 solve our own mask at the estimated pose is a close stand-in: `adapt_quantiles` picks the pair
 whose mask best matches it (IoU), and the calibration fits that target again. Two numbers per
 episode are all the estimate chooses, so the target cannot copy the estimate's pose error; the
-pixels are still decided by the episode's scores. Picked against the round-1 estimates the
-pairs give pseudo-GT IoU 0.961 (oracle 0.963; measured 2026-12-14, docs/benchmarks.md).
+pixels are still decided by the episode's scores. After the default two adapted rounds the
+targets reach pseudo-GT IoU 0.967 (median; min 0.866, vs 0.874 / 0.599 for the median rule)
+and the calibrated median pose error drops from 1.74 mm / 0.67 deg to 1.44 mm / 0.38 deg
+(measured 2026-12-14, docs/benchmarks.md).
 
 All of it is pure and fixed-shape (histograms with a fixed bin count, morphology as
 `reduce_window`, components as a flood fill by dilation constrained to the mask in a
