@@ -225,14 +225,15 @@ def _solve_shard(renderer, q_open, T0, K, gt, med, std, *, height, width, opts: 
     S = opts.n_starts
 
     def make_loss(target):
-        def loss_at(x, idx):  # x [M, 6] for problems idx [M] -> [M]
-            T = pose_from_params(x, rep(T0)[idx])
+        def loss_at(x, idx=None):  # x [M, 6] for problems idx [M] (None: the first M) -> [M]
+            sel = (lambda a: rep(a)[idx]) if idx is not None else (lambda a: rep(a)[: x.shape[0]])  # noqa: E731
+            T = pose_from_params(x, sel(T0))
             q = jnp.broadcast_to(q_open, (x.shape[0],) + q_open.shape)
-            cov = _coverage(renderer, q, T, rep(K)[idx], height, width, opts.supersample)
-            return 1.0 - iou_in_crop(cov, rep(target)[idx], 1.0)
+            cov = _coverage(renderer, q, T, sel(K), height, width, opts.supersample)
+            return 1.0 - iou_in_crop(cov, sel(target), 1.0)
 
-        def loss(x):  # [S * E, 6] or [E, 6] -> the same length
-            return loss_at(x, jnp.arange(x.shape[0]))
+        def loss(x):  # [S * E, 6] (every start) or [E, 6] (the restarts) -> the same length
+            return loss_at(x)
         loss.at = loss_at
         return loss
 
@@ -319,6 +320,13 @@ def _sharded_solve(renderer, q_open, T0, K, gt, med, std, H, W, opts):
 def _batch_score_maps(frames, grip, valid, crop: Crop, tau_open: float):
     """`pseudo_gt.score_maps` of each episode: med, std [E, ch, cw], open-frame counts [E]."""
     return jax.vmap(lambda f, g, v: _pgt.score_maps(f, g, v, crop, tau_open))(frames, grip, valid)
+
+
+@functools.partial(jax.jit, static_argnames=("otsu", "open_px", "close_px", "border_sides"))
+def _batch_masks(med, std, *, otsu, open_px, close_px, border_sides):
+    """`pseudo_gt.mask_from_scores` (the paper's quantiles) of each episode: [E, ch, cw] bool."""
+    return jax.vmap(lambda m, s: _pgt.mask_from_scores(m, s, otsu=otsu, open_px=open_px, close_px=close_px,
+                                                       border_sides=border_sides))(med, std)
 
 
 def _options(options: CalibrationOptions | None, kw: dict) -> CalibrationOptions:
@@ -422,8 +430,8 @@ def calibrate_scores(
         check_intrinsics(k, H, W)
     status = ["ok"] * E if status is None else list(status)
     gt = np.zeros((E, H, W), bool)
-    gt[:, crop.top:crop.bottom, crop.left:crop.right] = np.asarray(jax.jit(jax.vmap(
-        lambda m, s: _pgt.mask_from_scores(m, s, **opts.mask_kwargs())))(med, std)) & (n_open > 0)[:, None, None]
+    gt[:, crop.top:crop.bottom, crop.left:crop.right] = (
+        np.asarray(_batch_masks(jnp.asarray(med), jnp.asarray(std), **opts.mask_kwargs())) & (n_open > 0)[:, None, None])
     if masks is not None:
         masks = np.asarray(masks, bool)
         if masks.shape != (E, H, W):
