@@ -23,6 +23,7 @@ episode. Goal (issue 6): the paper's ~95k episodes in <= 30 min on one H100, i.e
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -72,7 +73,16 @@ def main() -> None:
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--adapt-rounds", type=int, nargs="+", default=[CalibrationOptions().pgt_adapt_rounds],
                    help="pgt_adapt_rounds values to time (score-map files only)")
+    p.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                   help="a CalibrationOptions field for every row, e.g. --option pgt_soft=0.05 (repeatable; JSON values)")
     a = p.parse_args()
+    opts = {}
+    for kv in a.option:
+        k, sep, v = kv.partition("=")
+        if not sep:
+            raise SystemExit(f"--option {kv!r}: expected NAME=VALUE, e.g. pgt_soft=0.05")
+        opts[k] = json.loads(v)
+    options = CalibrationOptions(**opts)
     if a.save_masks:
         save_masks(a.cache, a.save_masks)
         return
@@ -96,7 +106,7 @@ def main() -> None:
     dev = jax.devices()[0]
     what = "score maps (pseudo-GT rounds)" if scores is not None else ("pseudo-GT masks" if a.masks else "oracle masks")
     print(f"device: {dev.device_kind} x{jax.local_device_count()} ({jax.default_backend()}), jax {jax.__version__}; "
-          f"{E0} episodes {H} x {W}, targets from {what}; options: {CalibrationOptions()}")
+          f"{E0} episodes {H} x {W}, targets from {what}; options: {options}")
     print("| adapted rounds | episodes per call | compile s | solve s | episodes/s | loss evals / episode (median) |")
     print("|---:|---:|---:|---:|---:|---:|")
     frames = np.zeros((4, H, W, 3), np.uint8)  # unused (masks= override); only validated
@@ -106,10 +116,11 @@ def main() -> None:
             if scores is not None:
                 med, std, n_open = scores
                 run = lambda: calibrate_scores(emb, med[idx], std[idx], n_open[idx], K, T_init[idx], (H, W),  # noqa: E731
-                                               pgt_adapt_rounds=rounds)
+                                               options, pgt_adapt_rounds=rounds)
             else:
                 eps = [(frames, np.zeros(4, np.float32))] * B
-                run = lambda: calibrate_episodes(emb, eps, K, T_init[idx], masks=masks[idx], min_open_frames=1)  # noqa: E731
+                run = lambda: calibrate_episodes(emb, eps, K, T_init[idx], options, masks=masks[idx],  # noqa: E731
+                                                 min_open_frames=1)
             t = time.perf_counter()
             run()
             first = time.perf_counter() - t

@@ -19,8 +19,8 @@ import pytest
 from cloak_jax import robots
 from cloak_jax.calibration import (CalibrationOptions, CalibrationResult, Crop, adapt_quantiles, calibrate_episode,
                                    calibrate_episodes, calibrate_scores, flag_outliers, mask_from_scores,
-                                   pose_errors, pseudo_gt_mask, score_maps, write_table)
-from cloak_jax.calibration.pseudo_gt import closing, components_touching, opening, otsu_threshold, refine_mask
+                                   pose_errors, pseudo_gt_mask, score_maps, soft_mask_from_scores, write_table)
+from cloak_jax.calibration.pseudo_gt import closing, components_touching, dilate, opening, otsu_threshold, refine_mask
 from cloak_jax.calibration.synthetic import perturb
 from cloak_jax.raster import mask_renderer
 
@@ -320,6 +320,35 @@ def test_adapt_quantiles_is_the_best_pair_of_its_grid():
     # the paper's rule is the grid point (0.5, 0.5) of the same family
     np.testing.assert_array_equal(np.asarray(mask_from_scores(med, std)),
                                   (np.asarray(med) < np.median(np.asarray(med))) & (np.asarray(std) < np.median(np.asarray(std))))
+
+
+def test_soft_mask_is_a_ramp_between_the_quantiles_and_tends_to_the_hard_mask():
+    """soft_mask_from_scores: in [0, 1]; 1 below both (q - w) quantiles, 0 above either (q + w)
+    quantile; an analytic ramp in between; the hard mask as w -> 0; Otsu gates it like the hard
+    one; the mask-level refinements set its support."""
+    rng = np.random.default_rng(3)
+    med = jnp.asarray(rng.uniform(0, 255, (30, 40)), jnp.float32)
+    std = jnp.asarray(rng.uniform(0, 40, (30, 40)), jnp.float32)
+    q, w = (0.4, 0.6), 0.1
+    soft = np.asarray(jax.jit(lambda m, s: soft_mask_from_scores(m, s, q, w))(med, std))
+    m, s = np.asarray(med), np.asarray(std)
+    lo_m, hi_m = np.quantile(m, [q[0] - w, q[0] + w])
+    lo_s, hi_s = np.quantile(s, [q[1] - w, q[1] + w])
+    assert soft.min() >= 0.0 and soft.max() <= 1.0
+    assert np.all(soft[(m <= lo_m) & (s <= lo_s)] == 1.0) and np.all(soft[(m >= hi_m) | (s >= hi_s)] == 0.0)
+    expect = np.clip((hi_m - m) / (hi_m - lo_m), 0, 1) * np.clip((hi_s - s) / (hi_s - lo_s), 0, 1)
+    np.testing.assert_allclose(soft, expect, atol=1e-4)
+    hard = np.asarray(mask_from_scores(med, std, q))
+    thin = np.asarray(soft_mask_from_scores(med, std, q, 1e-4))
+    assert np.mean((thin > 0.5) == hard) > 0.995
+    gated = np.asarray(soft_mask_from_scores(med, std, q, w, otsu=("intensity",)))
+    np.testing.assert_array_equal(gated[m >= float(otsu_threshold(med))], 0.0)
+    # with a mask-level refinement the refined hard mask is the support: 1 on it, 0 beyond 1 px of it
+    refined = np.asarray(mask_from_scores(med, std, q, open_px=3))
+    both = np.asarray(soft_mask_from_scores(med, std, q, w, open_px=3))
+    assert np.all(both[refined] == 1.0) and np.all(both[~np.asarray(dilate(jnp.asarray(refined), 3))] == 0.0)
+    with pytest.raises(ValueError, match="pgt_soft"):
+        CalibrationOptions(pgt_soft=0.7)
 
 
 def test_pseudo_gt_splits_into_score_maps_and_mask():

@@ -3,8 +3,9 @@
 Public entry points: `calibrate_episode`, `calibrate_episodes`, `calibrate_scores` (the same
 from precomputed score maps), `flag_outliers`, `pseudo_gt_mask` (the paper's median rule plus
 optional refinements: `otsu_threshold`, `refine_mask`; its parts `score_maps`,
-`mask_from_scores`, and `adapt_quantiles` for the pose-adapted rounds), `Crop`, `write_table`, `CalibrationOptions`, `CalibrationResult`; synthetic ground-truth
-episodes in `cloak_jax.calibration.synthetic`.
+`mask_from_scores`, its fractional twin `soft_mask_from_scores`, and `adapt_quantiles` for the
+pose-adapted rounds), `Crop`, `write_table`, `CalibrationOptions`, `CalibrationResult`; synthetic
+ground-truth episodes in `cloak_jax.calibration.synthetic`.
 """
 
 from cloak_jax.calibration.calibrate import (
@@ -26,6 +27,7 @@ from cloak_jax.calibration.pseudo_gt import (
     pseudo_gt_mask,
     refine_mask,
     score_maps,
+    soft_mask_from_scores,
 )
 
 __all__ = [
@@ -44,5 +46,6 @@ __all__ = [
     "pseudo_gt_mask",
     "refine_mask",
     "score_maps",
+    "soft_mask_from_scores",
     "write_table",
 ]

@@ -59,6 +59,7 @@ class CalibrationOptions:
     pgt_adapt_bins: int = _pgt.DEFAULT_ADAPT_BINS  # quantile grid 1/bins ... 1
     pgt_adapt_step: float = 0.5  # adapted rounds start near the answer: simplex step x this, restart_max_iter iterations
     pgt_adapt_restarts: int = 2  # restarts after each adapted round's first stage (round 0: `restarts`)
+    pgt_soft: float = _pgt.DEFAULT_SOFT  # adapted rounds fit `soft_mask_from_scores` with this quantile half-width (0: the hard mask)
     max_iter: int = 300  # Nelder–Mead iterations (2 loss evaluations each, +6 per shrink)
     step_mm: float = 4.0  # initial simplex step, translation (mm)
     step_deg: float = 2.0  # initial simplex step, rotation (deg)
@@ -83,6 +84,8 @@ class CalibrationOptions:
             raise ValueError(f"pgt_adapt_restarts must be an int >= 0, got {self.pgt_adapt_restarts!r}")
         if not 0.0 < float(self.pgt_adapt_step) <= 1.0:
             raise ValueError(f"pgt_adapt_step must be in (0, 1] (a fraction of step_mm / step_deg), got {self.pgt_adapt_step!r}")
+        if not 0.0 <= float(self.pgt_soft) < 0.5:
+            raise ValueError(f"pgt_soft must be in [0, 0.5) (a quantile half-width; 0 = hard target), got {self.pgt_soft!r}")
         if not (isinstance(self.pgt_adapt_bins, int) and self.pgt_adapt_bins >= 2):
             raise ValueError(f"pgt_adapt_bins must be an int >= 2 (the quantile grid 1/bins ... 1), got {self.pgt_adapt_bins!r}")
 
@@ -183,7 +186,8 @@ def pose_errors(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def iou_in_crop(pred: Float[Array, "*b h w"], gt: Array, crop_mask: Array) -> Float[Array, "*b"]:
-    """(soft) IoU of pred (bool or fractional coverage) with a boolean gt, inside the crop."""
+    """(soft) IoU of pred with gt inside the crop; either may be bool or fractional in [0, 1]
+    (sum of minima over sum of maxima: the plain IoU for bool masks)."""
     p = pred.astype(jnp.float32) * crop_mask
     g = gt.astype(jnp.float32) * crop_mask
     inter = jnp.sum(jnp.minimum(p, g), axis=(-2, -1))
@@ -249,7 +253,10 @@ def _solve_shard(renderer, q_open, T0, K, gt, med, std, *, height, width, opts: 
         offsets = offsets.at[1:].set(signs * step)
     mask_kw = opts.mask_kwargs()
     adapt = jax.vmap(lambda m, s, r: _pgt.adapt_quantiles(m, s, r, otsu=mask_kw["otsu"], bins=opts.pgt_adapt_bins))
-    target_at = jax.vmap(lambda m, s, qa, qs: _pgt.mask_from_scores(m, s, (qa, qs), **mask_kw))
+    if opts.pgt_soft:
+        target_at = jax.vmap(lambda m, s, qa, qs: _pgt.soft_mask_from_scores(m, s, (qa, qs), opts.pgt_soft, **mask_kw))
+    else:
+        target_at = jax.vmap(lambda m, s, qa, qs: _pgt.mask_from_scores(m, s, (qa, qs), **mask_kw).astype(jnp.float32))
 
     def one_round(rnd, st):
         x, _, _, n_iter, n_evals, target, quant = st
@@ -281,7 +288,8 @@ def _solve_shard(renderer, q_open, T0, K, gt, med, std, *, height, width, opts: 
         return st + (target, quant)
 
     zeros = jnp.zeros(E, jnp.int32)
-    init = (jnp.zeros((E, 6), jnp.float32), jnp.ones(E, jnp.float32), jnp.zeros(E, bool), zeros, zeros, gt,
+    init = (jnp.zeros((E, 6), jnp.float32), jnp.ones(E, jnp.float32), jnp.zeros(E, bool), zeros, zeros,
+            gt.astype(jnp.float32),
             jnp.broadcast_to(jnp.asarray(_pgt.PAPER_QUANTILES, jnp.float32), (E, 2)))
     x, fun, conv, n_iter, n_evals, _, quant = jax.lax.fori_loop(0, 1 + opts.pgt_adapt_rounds, one_round, init)
     return pose_from_params(x, T0), fun, conv, n_iter, n_evals, quant

@@ -51,6 +51,21 @@ targets reach pseudo-GT IoU 0.967 (median; min 0.866, vs 0.874 / 0.599 for the m
 and the calibrated median pose error drops from 1.74 mm / 0.67 deg to 1.44 mm / 0.38 deg
 (measured 2026-12-14, docs/benchmarks.md).
 
+**Fractional target** (`soft_mask_from_scores`; the calibration's adapted rounds fit it,
+``CalibrationOptions.pgt_soft``, default 0.15; 0 = the hard mask): each score's step at its
+quantile q becomes a linear ramp from the (q - w) to the (q + w) spatial quantile, the two ramps
+multiplied, and the solver's soft IoU (sum of minima over sum of maxima) is taken against that.
+Pixels far inside both thresholds count fully, pixels near a threshold — silhouette pixels,
+whose median and std blend gripper and background, and borderline shading — count in part, so
+one borderline pixel no longer flips the target. This is an empirical choice, measured on the
+two sets of 50 synthetic benchmark episodes (2026-12-16, docs/benchmarks.md; w chosen on the
+first set, checked on the second): w = 0.15 lifts the median mask IoU from 0.9700 / 0.9694
+(hard target) to 0.9738 / 0.9718 and the median pose error from 1.45 / 1.62 mm to 1.30 /
+1.51 mm (w = 0.05 / 0.10 / 0.20: 0.9711 / 0.9734 / 0.9734 on the first set). The ramp's value
+is not the pixel's coverage: in a toy scene whose background scores are spread uniformly just
+above the gripper's, it under-counts outline pixels and the loss's minimum moves off the true
+pose by ~0.5 mm (checked 2026-12-16), so on data unlike the benchmark compare `pgt_soft=0`.
+
 All of it is pure and fixed-shape (histograms with a fixed bin count, morphology as
 `reduce_window`, components as a flood fill by dilation constrained to the mask in a
 `while_loop`), so it jits and vmaps over episodes.
@@ -79,6 +94,7 @@ DEFAULT_CLOSE_PX = 0
 DEFAULT_BORDER_SIDES = ""
 PAPER_QUANTILES = (0.5, 0.5)  # (q_int, q_std): below the spatial median of both scores
 DEFAULT_ADAPT_BINS = 128  # quantile grid of `adapt_quantiles`: 1/128 ... 1
+DEFAULT_SOFT = 0.15  # quantile half-width of the fractional target's ramps (`soft_mask_from_scores`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -278,6 +294,41 @@ def mask_from_scores(
     q_int, q_std = quantiles
     m = (med < jnp.quantile(med, q_int)) & (std < jnp.quantile(std, q_std)) & _otsu_ok(med, std, otsu)
     return refine_mask(m, open_px, close_px, border_sides)
+
+
+def soft_mask_from_scores(
+    med: Float[Array, "ch cw"],
+    std: Float[Array, "ch cw"],
+    quantiles=PAPER_QUANTILES,
+    width: float = DEFAULT_SOFT,
+    *,
+    otsu: tuple[str, ...] = DEFAULT_OTSU,
+    open_px: int = DEFAULT_OPEN_PX,
+    close_px: int = DEFAULT_CLOSE_PX,
+    border_sides: str = DEFAULT_BORDER_SIDES,
+) -> Float[Array, "ch cw"]:
+    """The fractional version of `mask_from_scores` (module doc, "Fractional target"): per score
+    a ramp from 1 at its (q - width) spatial quantile to 0 at its (q + width) quantile, the two
+    ramps multiplied, 0 where a score named in `otsu` fails its Otsu split. A pixel well below
+    both thresholds is 1, one well above either is 0, a silhouette pixel (its median and std
+    blend gripper and background) lands in between. With mask-level refinements on, the hard
+    mask they produce decides the support: its pixels are 1 and the ramp survives only within
+    1 px of it (so removed specks stay removed and closed gaps stay filled). width -> 0 gives the
+    hard mask (up to pixels exactly at a threshold). Pure; quantiles may be traced."""
+    check_quantiles(quantiles)
+    otsu = _otsu_names(otsu)
+
+    def ramp(x, q):
+        lo, hi = jnp.quantile(x, jnp.clip(jnp.stack([q - width, q + width]), 0.0, 1.0))
+        return jnp.clip((hi - x) / jnp.maximum(hi - lo, 1e-6), 0.0, 1.0)
+
+    q_int, q_std = quantiles
+    soft = ramp(med, q_int) * ramp(std, q_std) * _otsu_ok(med, std, otsu)
+    if open_px > 1 or close_px > 1 or border_sides:
+        hard = mask_from_scores(med, std, quantiles, otsu=otsu, open_px=open_px, close_px=close_px,
+                                border_sides=border_sides)
+        soft = jnp.maximum(hard.astype(soft.dtype), soft * dilate(hard, 3))
+    return soft
 
 
 def adapt_quantiles(
