@@ -23,7 +23,6 @@ episode. Goal (issue 6): the paper's ~95k episodes in <= 30 min on one H100, i.e
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -76,13 +75,10 @@ def main() -> None:
     p.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
                    help="a CalibrationOptions field for every row, e.g. --option pgt_soft=0.05 (repeatable; JSON values)")
     a = p.parse_args()
-    opts = {}
-    for kv in a.option:
-        k, sep, v = kv.partition("=")
-        if not sep:
-            raise SystemExit(f"--option {kv!r}: expected NAME=VALUE, e.g. pgt_soft=0.05")
-        opts[k] = json.loads(v)
-    options = CalibrationOptions(**opts)
+    try:
+        options = CalibrationOptions.from_assignments(a.option)
+    except ValueError as e:
+        raise SystemExit(f"--option: {e}") from None
     if a.save_masks:
         save_masks(a.cache, a.save_masks)
         return

@@ -177,11 +177,10 @@ def main(argv=None) -> dict:
     a = p.parse_args(argv)
 
     emb = robots.load(a.embodiment)
-    opts = {}
-    for kv in a.option:
-        k, _, v = kv.partition("=")
-        opts[k] = json.loads(v)
-    options = CalibrationOptions(**opts)
+    try:
+        options = CalibrationOptions.from_assignments(a.option)
+    except ValueError as e:
+        raise SystemExit(f"--option: {e}") from None
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
 

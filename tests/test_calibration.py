@@ -343,12 +343,21 @@ def test_soft_mask_is_a_ramp_between_the_quantiles_and_tends_to_the_hard_mask():
     assert np.mean((thin > 0.5) == hard) > 0.995
     gated = np.asarray(soft_mask_from_scores(med, std, q, w, otsu=("intensity",)))
     np.testing.assert_array_equal(gated[m >= float(otsu_threshold(med))], 0.0)
-    # with a mask-level refinement the refined hard mask is the support: 1 on it, 0 beyond 1 px of it
-    refined = np.asarray(mask_from_scores(med, std, q, open_px=3))
-    both = np.asarray(soft_mask_from_scores(med, std, q, w, open_px=3))
+    # with a mask-level refinement the refined hard mask is the support: 1 on it, 0 beyond 1 px of
+    # it (a dark, rigid block survives the 3 x 3 opening; the noise specks around it do not)
+    med_b, std_b = med.at[5:20, 5:25].set(1.0), std.at[5:20, 5:25].set(0.5)
+    refined = np.asarray(mask_from_scores(med_b, std_b, q, open_px=3))
+    both = np.asarray(soft_mask_from_scores(med_b, std_b, q, w, open_px=3))
+    assert refined[5:20, 5:25].all() and refined.sum() < np.asarray(mask_from_scores(med_b, std_b, q)).sum()
     assert np.all(both[refined] == 1.0) and np.all(both[~np.asarray(dilate(jnp.asarray(refined), 3))] == 0.0)
+    assert np.any((both > 0) & ~refined)  # the ramp survives next to the support
     with pytest.raises(ValueError, match="pgt_soft"):
         CalibrationOptions(pgt_soft=0.7)
+    assert CalibrationOptions.from_assignments(["pgt_soft=0.05", 'pgt_otsu=["std"]']) == CalibrationOptions(
+        pgt_soft=0.05, pgt_otsu=("std",))
+    for bad, msg in (("pgt_soft", "NAME=VALUE"), ("pgt_soft=abc", "not JSON"), ("pgt_sof=0.1", "did you mean 'pgt_soft'")):
+        with pytest.raises(ValueError, match=msg):
+            CalibrationOptions.from_assignments([bad])
 
 
 def test_pseudo_gt_splits_into_score_maps_and_mask():

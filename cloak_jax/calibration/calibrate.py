@@ -89,6 +89,21 @@ class CalibrationOptions:
         if not (isinstance(self.pgt_adapt_bins, int) and self.pgt_adapt_bins >= 2):
             raise ValueError(f"pgt_adapt_bins must be an int >= 2 (the quantile grid 1/bins ... 1), got {self.pgt_adapt_bins!r}")
 
+    @classmethod
+    def from_assignments(cls, items: Sequence[str]) -> "CalibrationOptions":
+        """Options from command-line `NAME=VALUE` strings, VALUE as JSON (e.g. `pgt_soft=0.05`,
+        `'pgt_otsu=["intensity","std"]'`); unknown names get the closest field in the error."""
+        kw = {}
+        for kv in items:
+            k, sep, v = kv.partition("=")
+            if not sep:
+                raise ValueError(f"option {kv!r}: expected NAME=VALUE with a JSON value, e.g. pgt_soft=0.05")
+            try:
+                kw[k.strip()] = json.loads(v)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"option {kv!r}: the value is not JSON ({e}); quote strings, e.g. pgt_border_sides='\"b\"'") from None
+        return _options(cls(), kw)
+
     def mask_kwargs(self) -> dict:
         """Keyword arguments of `pseudo_gt.mask_from_scores` (Otsu and mask-level refinements)."""
         return dict(otsu=self.pgt_otsu, open_px=self.pgt_open_px, close_px=self.pgt_close_px,
