@@ -211,7 +211,8 @@ def iou_in_crop(pred: Float[Array, "*b h w"], gt: Array, crop_mask: Array) -> Fl
 
 
 def _coverage(renderer, qpos, T, K, height, width, s: int):
-    """Mask as fractional coverage: render at s x and average-pool (s = 1: the boolean mask)."""
+    """Mask as fractional coverage: render at s x and average-pool (s = 1: the boolean mask).
+    qpos: the joint states or their `GeomPoses` (see `MaskRenderer.render`)."""
     if s == 1:
         return renderer.render(qpos, T, K, height, width).astype(jnp.float32)
     S = jnp.diag(jnp.array([s, s, 1.0], K.dtype))
@@ -242,13 +243,16 @@ def _solve_shard(renderer, q_open, T0, K, gt, med, std, *, height, width, opts: 
     """
     E = T0.shape[0]
     S = opts.n_starts
+    open_poses = renderer.geom_poses(q_open)  # the gripper's geoms in the camera body: FK once, not per loss
+
+    def posed(m):  # the open gripper, m times
+        return jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), open_poses)
 
     def make_loss(target):
         def loss_at(x, idx=None):  # x [M, 6] for problems idx [M] (None: the first M) -> [M]
             sel = (lambda a: rep(a)[idx]) if idx is not None else (lambda a: rep(a)[: x.shape[0]])  # noqa: E731
             T = pose_from_params(x, sel(T0))
-            q = jnp.broadcast_to(q_open, (x.shape[0],) + q_open.shape)
-            cov = _coverage(renderer, q, T, sel(K), height, width, opts.supersample)
+            cov = _coverage(renderer, posed(x.shape[0]), T, sel(K), height, width, opts.supersample)
             return 1.0 - iou_in_crop(cov, sel(target), 1.0)
 
         def loss(x):  # [S * E, 6] (every start) or [E, 6] (the restarts) -> the same length
@@ -277,16 +281,28 @@ def _solve_shard(renderer, q_open, T0, K, gt, med, std, *, height, width, opts: 
         x, _, _, n_iter, n_evals, target, quant = st
         if opts.pgt_adapt_rounds:  # round 0 keeps gt and the paper's quantiles
             def adapted(_):
-                q = jnp.broadcast_to(q_open, (E,) + q_open.shape)
-                ref = renderer.render(q, pose_from_params(x, T0), K, height, width)
+                ref = renderer.render(posed(E), pose_from_params(x, T0), K, height, width)
                 qa, qs = adapt(med, std, ref)
                 return target_at(med, std, qa, qs), jnp.stack([qa, qs], axis=-1)
             target, quant = jax.lax.cond(rnd > 0, adapted, lambda _: (target, quant), None)
         loss = make_loss(target)
         first = rnd == 0
         rstep = step * jnp.where(first, 1.0, opts.pgt_adapt_step)
+        first_iter = jnp.where(first, opts.max_iter, opts.restart_max_iter)
+        n_restarts = opts.restarts if not opts.pgt_adapt_rounds else jnp.where(first, opts.restarts, opts.pgt_adapt_restarts)
+        if S == 1:
+            # One start: the first stage is restart 0 at full size; stages share one Nelder–Mead,
+            # so the compiled program holds one copy of the loss's renderer per call site, not two.
+            def stage(k, st):
+                x, _, _, n_iter, n_evals = st
+                res = nm(loss, x, rstep * 0.5 ** k.astype(jnp.float32),
+                         jnp.where(k == 0, first_iter, opts.restart_max_iter))
+                return res.x, res.fun, res.converged, n_iter + res.n_iter, n_evals + res.n_evals
+
+            st = jax.lax.fori_loop(0, 1 + n_restarts, stage, (x,) + st[1:5])
+            return st + (target, quant)
         x0 = (offsets[:, None] * jnp.where(first, 1.0, opts.pgt_adapt_step) + x[None]).reshape(S * E, 6)
-        res = nm(loss, x0, rstep, jnp.where(first, opts.max_iter, opts.restart_max_iter))
+        res = nm(loss, x0, rstep, first_iter)
         fun = res.fun.reshape(S, E)
         best = jnp.argmin(fun, axis=0)
         pick = lambda a: a.reshape((S, E) + a.shape[1:])[best, jnp.arange(E)]  # noqa: E731
@@ -298,7 +314,6 @@ def _solve_shard(renderer, q_open, T0, K, gt, med, std, *, height, width, opts: 
             res = nm(loss, x, rstep * 0.5 ** (r + 1).astype(jnp.float32), opts.restart_max_iter)
             return res.x, res.fun, res.converged, n_iter + res.n_iter, n_evals + res.n_evals
 
-        n_restarts = opts.restarts if not opts.pgt_adapt_rounds else jnp.where(first, opts.restarts, opts.pgt_adapt_restarts)
         st = jax.lax.fori_loop(0, n_restarts, restart, st)
         return st + (target, quant)
 

@@ -9,7 +9,8 @@ T_cam_geom = T_ee_cam^-1 T_body_geom, and rasterize (`winding.py`; `kernel.py` f
 Host wrapper + jitted core: `MaskRenderer` resolves names, prepares meshes once (`mesh.py`) and
 validates inputs in numpy; `_render_batch` is the jitted core and the one place that batches.
 
-Batching convention: qpos [*b, nq]; T_ee_cam [*b, 4, 4] or [4, 4] (one camera for all states);
+Batching convention: qpos [*b, nq] (or its `GeomPoses`, from `MaskRenderer.geom_poses`: the FK
+done once for many cameras); T_ee_cam [*b, 4, 4] or [4, 4] (one camera for all states);
 K [*b, 3, 3] or [3, 3]. Output bool [*b, height, width].
 """
 
@@ -17,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -48,21 +49,44 @@ jax.tree_util.register_dataclass(
     meta_fields=[])
 
 
-def _geom_poses_cam(geo: _Geometry, mjx_model, qpos, T_ee_cam, *, body_id: int):
-    """(R_cam_geom [g, 3, 3], p_cam_geom [g, 3]) of one state (qpos [nq]) and camera (T [4, 4])."""
+class GeomPoses(NamedTuple):
+    """Poses of the mask geoms in the camera body's frame (a pytree): what `render` needs of the
+    joint state. R_bg [*b, g, 3, 3], p_bg [*b, g, 3] (m), g = the renderer's geoms in order.
+
+    From `MaskRenderer.geom_poses(qpos)`. Render many camera poses of one state (calibration's
+    solver) from these instead of qpos, and the forward kinematics runs once, not per image.
+    """
+
+    R_bg: jax.Array
+    p_bg: jax.Array
+
+
+def _geoms_in_body(geo: _Geometry, mjx_model, qpos, *, body_id: int):
+    """(R_body_geom [g, 3, 3], p_body_geom [g, 3]) of one state (qpos [nq]).
+
+    T_body_geom = T_world_body^-1 T_world_geom, with body = the camera's: the arm cancels."""
     if mjx_model is None:  # no degrees of freedom: the poses were computed once on the host
         R_wb, p_wb, R_wg, p_wg = geo.static_poses
     else:
         d = kinematics.fk(mjx_model, qpos)
         R_wb, p_wb = d.xmat[body_id], d.xpos[body_id]
         R_wg, p_wg = d.geom_xmat[geo.geom_ids], d.geom_xpos[geo.geom_ids]  # [g, 3, 3], [g, 3]
-    # T_cam_geom = T_ee_cam^-1 T_world_body^-1 T_world_geom, with ee = the camera's body. The
-    # arm's pose cancels in T_world_body^-1 T_world_geom.
+    return jnp.einsum("ji,gjk->gik", R_wb, R_wg), (p_wg - p_wb) @ R_wb
+
+
+def _geom_poses_cam(R_bg, p_bg, T_ee_cam):
+    """(R_cam_geom [g, 3, 3], p_cam_geom [g, 3]): T_cam_geom = T_ee_cam^-1 T_body_geom."""
     R_ec, p_ec = T_ee_cam[:3, :3], T_ee_cam[:3, 3]
-    R_cw = R_ec.T @ R_wb.T  # world -> camera rotation
-    R_cg = jnp.einsum("ij,gjk->gik", R_cw, R_wg)  # [g, 3, 3]
-    p_cg = (p_wg - p_wb) @ R_wb @ R_ec - p_ec @ R_ec  # = R_ec^T (R_wb^T (p_wg - p_wb) - p_ec)
+    R_cg = jnp.einsum("ji,gjk->gik", R_ec, R_bg)  # [g, 3, 3]
+    p_cg = (p_bg - p_ec) @ R_ec  # = R_ec^T (p_bg - p_ec)
     return R_cg, p_cg
+
+
+@functools.partial(jax.jit, static_argnames=("body_id",))
+def _geom_poses_batch(geo, mjx_model, qpos, *, body_id):
+    """`GeomPoses` of qpos [n, nq] (vmapped FK)."""
+    return GeomPoses(*jax.vmap(functools.partial(_geoms_in_body, body_id=body_id), in_axes=(None, None, 0))(
+        geo, mjx_model, qpos))
 
 
 def _verts_cam(geo: _Geometry, R_cg, p_cg):
@@ -85,15 +109,18 @@ def _verts_cam(geo: _Geometry, R_cg, p_cg):
     "cam_batched", "K_batched"))
 def _render_batch(geo, mjx_model, qpos, T_ee_cam, K, znear, *, body_id, height, width,
                   dilate_px, mode, budget, cut_slots, cull_back, cam_batched, K_batched):
-    """Jitted core: qpos [n, nq], T_ee_cam [n|-, 4, 4], K [n|-, 3, 3] -> bool [n, h, w], [n].
+    """Jitted core: qpos [n, nq] or its `GeomPoses` [n, ...], T_ee_cam [n|-, 4, 4],
+    K [n|-, 3, 3] -> bool [n, h, w], [n].
 
     The one place that batches: FK and geom poses are vmapped per image; the rasterizers then
     take the whole batch (`winding.winding_masks`, batch minor) or vmap one image ("spans").
     """
-    n = qpos.shape[0]
-    poses = functools.partial(_geom_poses_cam, body_id=body_id)
-    R_cg, p_cg = jax.vmap(poses, in_axes=(None, None, 0, 0 if cam_batched else None))(
-        geo, mjx_model, qpos, T_ee_cam)
+    if isinstance(qpos, GeomPoses):
+        R_bg, p_bg = qpos
+    else:
+        R_bg, p_bg = _geom_poses_batch(geo, mjx_model, qpos, body_id=body_id)
+    n = R_bg.shape[0]
+    R_cg, p_cg = jax.vmap(_geom_poses_cam, in_axes=(0, 0, 0 if cam_batched else None))(R_bg, p_bg, T_ee_cam)
     v_cam = _verts_cam(geo, R_cg, p_cg)  # [v, 3, n]
     K_n = K if K_batched else jnp.broadcast_to(K, (n, 3, 3))
     if mode == "exact":
@@ -263,6 +290,19 @@ class MaskRenderer:
         self.budget_per_row = max(16.0, safety * float(np.max(total)) / height)
         return self.budget_per_row
 
+    def geom_poses(self, qpos: Float[Array, "*b nq"]) -> GeomPoses:
+        """`GeomPoses` [*b, ...] of joint states qpos [*b, nq] (MJX FK, jitted): pass them to
+        `render` in place of qpos to render many cameras of the same states without redoing FK."""
+        qpos = jnp.asarray(qpos)
+        nq = self.mj_model.nq
+        if qpos.ndim < 1 or qpos.shape[-1] != nq:
+            raise ValueError(f"qpos must be [..., {nq}] (nq of this model), got {qpos.shape}")
+        batch = qpos.shape[:-1]
+        flat = qpos.reshape(-1, nq).astype(jnp.float32)
+        poses = _geom_poses_batch(self.geometry, self.mjx_model, flat, body_id=self.body_id)
+        return GeomPoses(poses.R_bg.reshape(batch + poses.R_bg.shape[1:]),
+                         poses.p_bg.reshape(batch + poses.p_bg.shape[1:]))
+
     def __call__(self, qpos: Float[Array, "*b nq"], T_ee_cam: Float[Array, "*b 4 4"],
                  K: Float[Array, "*b 3 3"], height: int, width: int,
                  dilate_px: int = 0) -> Bool[Array, "*b height width"]:
@@ -277,11 +317,21 @@ class MaskRenderer:
             raise ValueError(f"image size must be positive, got {height} x {width}")
         if dilate_px < 0:
             raise ValueError(f"dilate_px must be >= 0, got {dilate_px}")
-        qpos, T_ee_cam, K = jnp.asarray(qpos), jnp.asarray(T_ee_cam), jnp.asarray(K)
-        nq = self.mj_model.nq
-        if qpos.ndim < 1 or qpos.shape[-1] != nq:
-            raise ValueError(f"qpos must be [..., {nq}] (nq of this model), got {qpos.shape}")
-        batch = qpos.shape[:-1]
+        T_ee_cam, K = jnp.asarray(T_ee_cam), jnp.asarray(K)
+        g = len(self.mesh.geom_ids)
+        if isinstance(qpos, GeomPoses):
+            R_bg, p_bg = jnp.asarray(qpos.R_bg), jnp.asarray(qpos.p_bg)
+            if R_bg.ndim < 3 or R_bg.shape[-3:] != (g, 3, 3) or p_bg.shape != R_bg.shape[:-1]:
+                raise ValueError(f"GeomPoses must hold R_bg [..., {g}, 3, 3] and p_bg [..., {g}, 3] (this "
+                                 f"renderer's {g} geoms; make them with its geom_poses(qpos)), got "
+                                 f"{R_bg.shape} and {p_bg.shape}")
+            batch = R_bg.shape[:-3]
+        else:
+            qpos = jnp.asarray(qpos)
+            nq = self.mj_model.nq
+            if qpos.ndim < 1 or qpos.shape[-1] != nq:
+                raise ValueError(f"qpos must be [..., {nq}] (nq of this model), got {qpos.shape}")
+            batch = qpos.shape[:-1]
         for name, x, tail in (("T_ee_cam", T_ee_cam, (4, 4)), ("K", K, (3, 3))):
             if x.ndim < 2 or x.shape[-2:] != tail:
                 raise ValueError(f"{name} must be [..., {tail[0]}, {tail[1]}], got {x.shape}")
@@ -295,7 +345,10 @@ class MaskRenderer:
             check_intrinsics(np.asarray(K), height, width)
         n = int(np.prod(batch)) if batch else 1
         cam_b, K_b = T_ee_cam.ndim > 2, K.ndim > 2
-        qpos = qpos.reshape(n, nq).astype(jnp.float32)
+        if isinstance(qpos, GeomPoses):
+            qpos = GeomPoses(R_bg.reshape(n, g, 3, 3).astype(jnp.float32), p_bg.reshape(n, g, 3).astype(jnp.float32))
+        else:
+            qpos = qpos.reshape(n, nq).astype(jnp.float32)
         T_ee_cam = (T_ee_cam.reshape(n, 4, 4) if cam_b else T_ee_cam).astype(jnp.float32)
         K = (K.reshape(n, 3, 3) if K_b else K).astype(jnp.float32)
         core = functools.partial(
@@ -309,7 +362,7 @@ class MaskRenderer:
         c = min(n, self.max_batch)
         # Spread chunks over devices only for eager calls: inside jit / shard_map the caller's
         # sharding decides placement.
-        eager = _is_concrete(qpos)
+        eager = _is_concrete(jax.tree.leaves(qpos)[0])
         devices = jax.local_devices() if n > c and eager else []
         if n > c and not eager:
             # Traced (inside jit / vmap / a solver loop): one copy of the kernel mapped over the
@@ -319,7 +372,7 @@ class MaskRenderer:
             pad = k * c - n
             chunks = lambda x: (jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]) if pad else x).reshape(
                 (k, c) + x.shape[1:])
-            xs = (chunks(qpos), chunks(T_ee_cam) if cam_b else None, chunks(K) if K_b else None)
+            xs = (jax.tree.map(chunks, qpos), chunks(T_ee_cam) if cam_b else None, chunks(K) if K_b else None)
 
             def one(args):
                 q_c, T_c, K_c = args
@@ -332,12 +385,14 @@ class MaskRenderer:
         outs = []
         for i in range(0, n, c):
             pick = lambda x, batched: x[i:i + c] if batched else x
-            q_c, T_c, K_c = pick(qpos, True), pick(T_ee_cam, cam_b), pick(K, K_b)
-            pad = c - q_c.shape[0]
+            q_c = jax.tree.map(lambda x: pick(x, True), qpos)
+            T_c, K_c = pick(T_ee_cam, cam_b), pick(K, K_b)
+            pad = c - min(c, n - i)
             if pad:
                 grow = lambda x, batched: (jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)])
                                            if batched else x)
-                q_c, T_c, K_c = grow(q_c, True), grow(T_c, cam_b), grow(K_c, K_b)
+                q_c = jax.tree.map(lambda x: grow(x, True), q_c)
+                T_c, K_c = grow(T_c, cam_b), grow(K_c, K_b)
             if len(devices) > 1:  # chunks take turns over the devices and run concurrently
                 dev = devices[(i // c) % len(devices)]
                 geo_d, mjx_d = self._replica(dev)
