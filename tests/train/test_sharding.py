@@ -55,11 +55,13 @@ def test_every_config_shards_its_big_leaves(name):
 
 def test_eight_virtual_devices_match_one_device():
     """Same code, same data: data x fsdp = 2 x 4 mesh vs one device, loss after each of 3 steps."""
+    root = Path(__file__).parents[2]
     env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8",
-           "JAX_PLATFORMS": "cpu"}
+           "JAX_PLATFORMS": "cpu",  # a script's sys.path starts at its own folder: put the checkout first
+           "PYTHONPATH": os.pathsep.join([str(root)] + [p for p in [os.environ.get("PYTHONPATH")] if p])}
     script = Path(__file__).with_name("multidevice_run.py")
     proc = subprocess.run([sys.executable, str(script), "3"], env=env, capture_output=True, text=True, timeout=900,
-                          cwd=Path(__file__).parents[2])
+                          cwd=root)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stderr[-3000:]
     res = json.loads(lines[-1][len("RESULT "):])
