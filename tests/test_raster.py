@@ -532,6 +532,31 @@ def test_bad_T_ee_cam(ours):
         ours(q, bottom, K, H, W)
 
 
+def test_geom_poses_stand_in_for_qpos_and_match_mujoco(ours, model, geom_ids):
+    """`geom_poses` are MuJoCo's T_body_geom = T_world_body^-1 T_world_geom, and rendering from them
+    (one state for many cameras, the calibration solver's use) gives the qpos path's pixels."""
+    rng = np.random.default_rng(11)
+    cases = [_random_case(rng) for _ in range(3)]
+    qs = np.stack([c[0] for c in cases])
+    P = ours.geom_poses(qs.reshape(3, 1, 3))
+    assert P.R_bg.shape == (3, 1, len(geom_ids), 3, 3) and P.p_bg.shape == (3, 1, len(geom_ids), 3)
+    d = mujoco.MjData(model)
+    body = model.body("hand").id
+    for i, q in enumerate(qs):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(model, d)
+        R_wb, p_wb = d.xmat[body].reshape(3, 3), d.xpos[body]
+        for j, g in enumerate(geom_ids):
+            np.testing.assert_allclose(P.R_bg[i, 0, j], R_wb.T @ d.geom_xmat[g].reshape(3, 3), atol=1e-5)
+            np.testing.assert_allclose(P.p_bg[i, 0, j], R_wb.T @ (d.geom_xpos[g] - p_wb), atol=1e-6)
+    Ts = np.stack([c[1] for c in cases])
+    one = raster.GeomPoses(*(np.broadcast_to(a[0, 0], (3,) + a.shape[2:]) for a in P))  # state 0, 3 cameras
+    np.testing.assert_array_equal(np.asarray(ours(one, Ts, K, H, W)),
+                                  np.asarray(ours(np.stack([qs[0]] * 3), Ts, K, H, W)))
+    with pytest.raises(ValueError, match="GeomPoses must hold"):
+        ours(raster.GeomPoses(P.R_bg[..., :2, :, :], P.p_bg[..., :2, :]), Ts[0], K, H, W)
+
+
 def test_batch_shape_mismatch(ours):
     q, T = _random_case(np.random.default_rng(10))
     with pytest.raises(ValueError, match="batch shape mismatch"):

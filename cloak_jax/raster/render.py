@@ -290,15 +290,19 @@ class MaskRenderer:
         self.budget_per_row = max(16.0, safety * float(np.max(total)) / height)
         return self.budget_per_row
 
-    def geom_poses(self, qpos: Float[Array, "*b nq"]) -> GeomPoses:
-        """`GeomPoses` [*b, ...] of joint states qpos [*b, nq] (MJX FK, jitted): pass them to
-        `render` in place of qpos to render many cameras of the same states without redoing FK."""
+    def _check_qpos(self, qpos) -> jax.Array:
         qpos = jnp.asarray(qpos)
         nq = self.mj_model.nq
         if qpos.ndim < 1 or qpos.shape[-1] != nq:
             raise ValueError(f"qpos must be [..., {nq}] (nq of this model), got {qpos.shape}")
+        return qpos
+
+    def geom_poses(self, qpos: Float[Array, "*b nq"]) -> GeomPoses:
+        """`GeomPoses` [*b, ...] of joint states qpos [*b, nq] (MJX FK, jitted): pass them to
+        `render` in place of qpos to render many cameras of the same states without redoing FK."""
+        qpos = self._check_qpos(qpos)
         batch = qpos.shape[:-1]
-        flat = qpos.reshape(-1, nq).astype(jnp.float32)
+        flat = qpos.reshape(-1, self.mj_model.nq).astype(jnp.float32)
         poses = _geom_poses_batch(self.geometry, self.mjx_model, flat, body_id=self.body_id)
         return GeomPoses(poses.R_bg.reshape(batch + poses.R_bg.shape[1:]),
                          poses.p_bg.reshape(batch + poses.p_bg.shape[1:]))
@@ -327,10 +331,7 @@ class MaskRenderer:
                                  f"{R_bg.shape} and {p_bg.shape}")
             batch = R_bg.shape[:-3]
         else:
-            qpos = jnp.asarray(qpos)
-            nq = self.mj_model.nq
-            if qpos.ndim < 1 or qpos.shape[-1] != nq:
-                raise ValueError(f"qpos must be [..., {nq}] (nq of this model), got {qpos.shape}")
+            qpos = self._check_qpos(qpos)
             batch = qpos.shape[:-1]
         for name, x, tail in (("T_ee_cam", T_ee_cam, (4, 4)), ("K", K, (3, 3))):
             if x.ndim < 2 or x.shape[-2:] != tail:
@@ -348,7 +349,7 @@ class MaskRenderer:
         if isinstance(qpos, GeomPoses):
             qpos = GeomPoses(R_bg.reshape(n, g, 3, 3).astype(jnp.float32), p_bg.reshape(n, g, 3).astype(jnp.float32))
         else:
-            qpos = qpos.reshape(n, nq).astype(jnp.float32)
+            qpos = qpos.reshape(n, self.mj_model.nq).astype(jnp.float32)
         T_ee_cam = (T_ee_cam.reshape(n, 4, 4) if cam_b else T_ee_cam).astype(jnp.float32)
         K = (K.reshape(n, 3, 3) if K_b else K).astype(jnp.float32)
         core = functools.partial(
