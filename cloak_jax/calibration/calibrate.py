@@ -290,15 +290,16 @@ def _solve_shard(renderer, q_open, T0, K, gt, med, std, *, height, width, opts: 
         rstep = step * jnp.where(first, 1.0, opts.pgt_adapt_step)
         first_iter = jnp.where(first, opts.max_iter, opts.restart_max_iter)
         n_restarts = opts.restarts if not opts.pgt_adapt_rounds else jnp.where(first, opts.restarts, opts.pgt_adapt_restarts)
-        if S == 1:
-            # One start: the first stage is restart 0 at full size; stages share one Nelder–Mead,
-            # so the compiled program holds one copy of the loss's renderer per call site, not two.
-            def stage(k, st):
-                x, _, _, n_iter, n_evals = st
-                res = nm(loss, x, rstep * 0.5 ** k.astype(jnp.float32),
-                         jnp.where(k == 0, first_iter, opts.restart_max_iter))
-                return res.x, res.fun, res.converged, n_iter + res.n_iter, n_evals + res.n_evals
 
+        def stage(k, st):  # stage k >= 1 is restart k: one simplex per episode, 0.5^k the size
+            x, _, _, n_iter, n_evals = st
+            res = nm(loss, x, rstep * 0.5 ** k.astype(jnp.float32),
+                     jnp.where(k == 0, first_iter, opts.restart_max_iter))
+            return res.x, res.fun, res.converged, n_iter + res.n_iter, n_evals + res.n_evals
+
+        if S == 1:
+            # One start: stage 0 is the first solve, so all stages share one Nelder–Mead and the
+            # compiled program holds one copy of the loss's renderer per call site, not two.
             st = jax.lax.fori_loop(0, 1 + n_restarts, stage, (x,) + st[1:5])
             return st + (target, quant)
         x0 = (offsets[:, None] * jnp.where(first, 1.0, opts.pgt_adapt_step) + x[None]).reshape(S * E, 6)
@@ -308,13 +309,7 @@ def _solve_shard(renderer, q_open, T0, K, gt, med, std, *, height, width, opts: 
         pick = lambda a: a.reshape((S, E) + a.shape[1:])[best, jnp.arange(E)]  # noqa: E731
         st = (pick(res.x), pick(res.fun), pick(res.converged),
               n_iter + res.n_iter.reshape(S, E).sum(0), n_evals + res.n_evals.reshape(S, E).sum(0))
-
-        def restart(r, st):  # one simplex per episode: `loss` at E points is the first copy's
-            x, _, _, n_iter, n_evals = st
-            res = nm(loss, x, rstep * 0.5 ** (r + 1).astype(jnp.float32), opts.restart_max_iter)
-            return res.x, res.fun, res.converged, n_iter + res.n_iter, n_evals + res.n_evals
-
-        st = jax.lax.fori_loop(0, n_restarts, restart, st)
+        st = jax.lax.fori_loop(1, 1 + n_restarts, stage, st)  # the restarts (`loss` at E points: the first copy's)
         return st + (target, quant)
 
     zeros = jnp.zeros(E, jnp.int32)

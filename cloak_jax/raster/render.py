@@ -330,9 +330,11 @@ class MaskRenderer:
                                  f"renderer's {g} geoms; make them with its geom_poses(qpos)), got "
                                  f"{R_bg.shape} and {p_bg.shape}")
             batch = R_bg.shape[:-3]
+            state = GeomPoses(R_bg.reshape(-1, g, 3, 3).astype(jnp.float32), p_bg.reshape(-1, g, 3).astype(jnp.float32))
         else:
             qpos = self._check_qpos(qpos)
             batch = qpos.shape[:-1]
+            state = qpos.reshape(-1, qpos.shape[-1]).astype(jnp.float32)
         for name, x, tail in (("T_ee_cam", T_ee_cam, (4, 4)), ("K", K, (3, 3))):
             if x.ndim < 2 or x.shape[-2:] != tail:
                 raise ValueError(f"{name} must be [..., {tail[0]}, {tail[1]}], got {x.shape}")
@@ -346,10 +348,7 @@ class MaskRenderer:
             check_intrinsics(np.asarray(K), height, width)
         n = int(np.prod(batch)) if batch else 1
         cam_b, K_b = T_ee_cam.ndim > 2, K.ndim > 2
-        if isinstance(qpos, GeomPoses):
-            qpos = GeomPoses(R_bg.reshape(n, g, 3, 3).astype(jnp.float32), p_bg.reshape(n, g, 3).astype(jnp.float32))
-        else:
-            qpos = qpos.reshape(n, self.mj_model.nq).astype(jnp.float32)
+        qpos = state  # [n, nq] or GeomPoses [n, g, ...]
         T_ee_cam = (T_ee_cam.reshape(n, 4, 4) if cam_b else T_ee_cam).astype(jnp.float32)
         K = (K.reshape(n, 3, 3) if K_b else K).astype(jnp.float32)
         core = functools.partial(
