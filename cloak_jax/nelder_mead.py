@@ -14,7 +14,7 @@ of Gao & Han (2012) — alpha = 1, gamma = 1 + 2/n, rho = 0.75 - 1/(2n), sigma =
 stall less in n >= 4 dimensions (scipy's `adaptive` option). A problem stops (its simplex frozen, no more counted
 evaluations) once both hold, as in scipy:
   max_i |x_i - x_best|_inf <= xatol  and  max_i |f_i - f_best| <= fatol;
-all stop at `max_iter`. Shapes: ``B`` problems, ``n`` dimensions.
+each stops after `max_iter` iterations of its own. Shapes: ``B`` problems, ``n`` dimensions.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def coefficients(n: int, adaptive: bool) -> tuple[float, float, float, float]:
 class NMResult(NamedTuple):
     x: Float[Array, "*b n"]  # best point
     fun: Float[Array, "*b"]  # f at x
-    n_iter: Int[Array, "*b"]  # iterations run before this problem converged (or max_iter)
+    n_iter: Int[Array, "*b"]  # steps this problem took before it converged (or max_iter); waits excluded
     n_evals: Int[Array, "*b"]  # evaluations of f counted for this problem
     converged: Bool[Array, "*b"]  # tolerances met before max_iter
 
@@ -65,9 +65,13 @@ def nelder_mead_batch(
     problem whenever any problem shrinks, which in a batch of thousands is nearly every
     iteration (n extra evaluations of the whole batch). Given `f_at(x [M, n], idx [M]) -> [M]`
     (problem idx[m] evaluated at x[m]) and `shrink_capacity` < 1, an iteration shrinks at most
-    ceil(shrink_capacity * B) problems, evaluating only theirs; a problem beyond the capacity
-    keeps its simplex, repeats the same (deterministic) step next iteration and shrinks then.
-    Results are the standard method's, possibly some iterations later.
+    ceil(shrink_capacity * B) problems, evaluating only theirs (those that have waited longest
+    first, then by index); a problem beyond the capacity keeps its simplex and waits: it repeats
+    the same (deterministic) step next iteration and shrinks then. A wait is not one of the
+    problem's `max_iter` iterations (`n_iter` counts the steps it took), so each problem takes
+    the same steps and reaches the same result whatever the capacity, its batch or its position
+    in it; the loop runs until every problem has converged or taken `max_iter` steps. Its
+    `n_evals` does count the waits' repeated evaluations (they are computed).
     """
     x0 = jnp.asarray(x0)
     B, n = x0.shape
@@ -86,15 +90,21 @@ def nelder_mead_batch(
         return (xspread <= xatol) & (fspread <= fatol)
 
     init = dict(
-        xs=xs, fs=fs, it=jnp.int32(0),
+        xs=xs, fs=fs, it=jnp.int32(0), wait=jnp.zeros(B, jnp.int32),
         n_iter=jnp.zeros(B, jnp.int32), n_evals=jnp.full(B, n + 1, jnp.int32), done=done_of(xs, fs),
     )
+    # A shrinking problem waits at most ceil((B - 1) / cap) iterations (longest wait served
+    # first), so this bound on the lock-step loop never cuts a problem's own max_iter steps short.
+    loop_bound = max_iter * (1 + -(-(B - 1) // cap)) if cap < B else max_iter
+
+    def running(s):
+        return ~s["done"] & (s["n_iter"] < max_iter)
 
     def cond(s):
-        return (s["it"] < max_iter) & ~jnp.all(s["done"])
+        return (s["it"] < loop_bound) & jnp.any(running(s))
 
     def body(s):
-        xs, fs, active = s["xs"], s["fs"], ~s["done"]
+        xs, fs, active = s["xs"], s["fs"], running(s)
         best, worst = xs[:, 0], xs[:, -1]
         f_best, f_second, f_worst = fs[:, 0], fs[:, -2], fs[:, -1]
         c = jnp.mean(xs[:, :-1], axis=1)
@@ -129,7 +139,6 @@ def nelder_mead_batch(
 
         def do_shrink_compact(xf):
             xs, fs = xf
-            pid = jnp.argsort(~shrink, stable=True)[:cap]  # shrinking problems first
             served = shrink[pid]  # [cap]
             pts = best[pid][:, None] + sigma * (xs[pid, 1:] - best[pid][:, None])  # cap n n
             f_pts = f_at(pts.reshape(cap * n, n), jnp.repeat(pid, n)).reshape(cap, n)
@@ -138,16 +147,20 @@ def nelder_mead_batch(
             return xs.at[pid].set(xs_p), fs.at[pid].set(fs_p)
 
         if cap < B:
-            rank = jnp.cumsum(shrink) - 1
-            shrink = shrink & (rank < cap)  # only these are served (and counted) this iteration
+            # Shrinking problems first, the longest-waiting of them first, then by index.
+            pid = jnp.argsort(jnp.where(shrink, -s["wait"], 1), stable=True)[:cap]
+            wanted = shrink
+            shrink = jnp.zeros(B, bool).at[pid].set(shrink[pid])  # served (and counted) this iteration
+            waiting = wanted & ~shrink
             xs, fs = jax.lax.cond(jnp.any(shrink), do_shrink_compact, lambda xf: xf, (xs, fs))
         else:
+            waiting = jnp.zeros(B, bool)
             xs, fs = jax.lax.cond(jnp.any(shrink), do_shrink, lambda xf: xf, (xs, fs))
         xs, fs = _sort(xs, fs)
         n_evals = s["n_evals"] + jnp.where(active, 2 + n * shrink, 0)
         return dict(
-            xs=xs, fs=fs, it=s["it"] + 1,
-            n_iter=s["n_iter"] + active.astype(jnp.int32), n_evals=n_evals,
+            xs=xs, fs=fs, it=s["it"] + 1, wait=jnp.where(waiting, s["wait"] + 1, 0),
+            n_iter=s["n_iter"] + (active & ~waiting).astype(jnp.int32), n_evals=n_evals,
             done=s["done"] | done_of(xs, fs),
         )
 

@@ -2,7 +2,8 @@
 
     # synthetic episodes with known truth (the accuracy table of docs/benchmarks.md):
     python experiments/calibrate.py --synthetic 50 --out out/calibration
-    # episodes cached as .npz (frames, gripper, K, T_ee_cam_init[, T_ee_cam_true]), e.g. from DROID:
+    # episodes cached as .npz (frames, gripper, K, T_ee_cam_init[, T_ee_cam_true, episode_index]),
+    # e.g. from DROID (episode_index: that array, else the last number in the file name):
     python experiments/calibrate.py --episodes 'ep_*.npz' --out out/calibration
 
 Writes `table.jsonl` (one row per episode: episode_index, T_ee_cam_xyz, T_ee_cam_quat_wxyz, loss,
@@ -10,10 +11,12 @@ iterations, loss_evals, converged, outlier, status, pgt_quantiles — the traini
 calibration table), `summary.json` (counts, outlier thresholds, timing, episodes/s, loss
 evaluations per episode, and with known truth the pose-error and IoU statistics and the
 pseudo-GT's own IoU with the true mask inside the crop, for the paper's rule and for the
-pose-adapted target the last round fitted) and `figure.png` (frame | mask at the
-initial pose | pseudo-GT | mask at the optimised pose, for the first `--figure` episodes).
+hard mask at the last round's adapted quantiles — the solver fits its soft version) and
+`figure.png` (frame | mask at the initial pose | pseudo-GT | mask at the optimised pose, for the
+first `--figure` episodes).
 Episodes are calibrated in batches of `--batch` (each batch one sharded solve over all local
-devices) with a progress bar; the 1 % outlier filter runs over all episodes at the end.
+devices) with a progress bar; the outlier filter (the furthest 1 % in translation and in
+rotation from the mean initial pose) runs over all episodes at the end.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import functools
 import glob
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -44,19 +48,36 @@ from cloak_jax.calibration.synthetic import Episode, make_episodes  # noqa: E402
 from cloak_jax.raster import mask_renderer  # noqa: E402
 
 
-def load_npz_episodes(pattern: str) -> list[Episode]:
-    paths = sorted(glob.glob(pattern))
+def npz_episode_index(path: str, d) -> int:
+    """The dataset's episode_index of an episode file: its `episode_index` array, else the last
+    number in the file name (`ep_000123.npz` -> 123) — the training reader matches rows by it."""
+    if "episode_index" in d.files:
+        return int(np.asarray(d["episode_index"]).reshape(()))
+    digits = re.findall(r"\d+", Path(path).stem)
+    if not digits:
+        raise SystemExit(f"{path}: no episode_index array and no number in the file name; add "
+                         f"`episode_index` to the npz or name the file like ep_000123.npz")
+    return int(digits[-1])
+
+
+def load_npz_episodes(pattern: str) -> tuple[list[Episode], list[int]]:
+    """Episodes of the files matching `pattern`, ordered by their episode_index, and those indices."""
+    paths = glob.glob(pattern)
     if not paths:
         raise SystemExit(f"--episodes {pattern!r} matches no file")
-    eps = []
+    eps = {}
     for p in paths:
         d = np.load(p)
         missing = {"frames", "gripper", "K", "T_ee_cam_init"} - set(d.files)
         if missing:
             raise SystemExit(f"{p}: missing arrays {sorted(missing)} (need frames, gripper, K, T_ee_cam_init)")
-        eps.append(Episode(d["frames"], d["gripper"], np.zeros((len(d["gripper"]), 0)), d["K"],
-                           d["T_ee_cam_true"] if "T_ee_cam_true" in d.files else None, d["T_ee_cam_init"]))
-    return eps
+        idx = npz_episode_index(p, d)
+        if idx in eps:
+            raise SystemExit(f"{p}: episode_index {idx} also belongs to {eps[idx][0]}; one file per episode")
+        eps[idx] = (p, Episode(d["frames"], d["gripper"], np.zeros((len(d["gripper"]), 0)), d["K"],
+                               d["T_ee_cam_true"] if "T_ee_cam_true" in d.files else None, d["T_ee_cam_init"]))
+    order = sorted(eps)
+    return [eps[i][1] for i in order], order
 
 
 def subsample(ep: Episode, max_frames: int) -> tuple[np.ndarray, np.ndarray]:
@@ -101,7 +122,7 @@ def accuracy(emb, eps, results, options: CalibrationOptions | None = None, max_f
     T_true = np.stack([e.T_ee_cam_true for e, _ in pairs])
     T_opt = np.stack([r.T_ee_cam for _, r in pairs])
     T_init = np.stack([e.T_ee_cam_init for e, _ in pairs])
-    K = pairs[0][0].K
+    K = np.stack([e.K for e, _ in pairs])  # each episode's own intrinsics
     mt, mo, mi = masks(T_true, K), masks(T_opt, K), masks(T_init, K)
     iou = lambda a, b: (a & b).sum((1, 2)) / np.maximum((a | b).sum((1, 2)), 1)  # noqa: E731
     et, er = pose_errors(T_opt, T_true)
@@ -119,7 +140,8 @@ def accuracy(emb, eps, results, options: CalibrationOptions | None = None, max_f
     if options is not None:
         pg = pseudo_gt_iou([e for e, _ in pairs], mt, options, max_frames)
         out["pseudo_gt"] = dict(iou_in_crop=stats(pg), iou_in_crop_min=float(pg.min()))
-        if options.pgt_adapt_rounds:  # the target the last round fitted
+        if options.pgt_adapt_rounds:  # the hard mask at the last round's adapted quantiles (the
+            # solver fitted its soft version when pgt_soft > 0)
             pa = pseudo_gt_iou([e for e, _ in pairs], mt, options, max_frames, [r.pgt_quantiles for _, r in pairs])
             out["pseudo_gt_adapted"] = dict(iou_in_crop=stats(pa), iou_in_crop_min=float(pa.min()))
     return out
@@ -193,8 +215,9 @@ def main(argv=None) -> dict:
             eps = make_episodes(emb, a.synthetic, seed=a.seed, n_frames=a.frames, height=a.height, width=a.width)
             if a.cache:
                 Path(a.cache).write_bytes(pickle.dumps(eps))
+        episode_index = list(range(len(eps)))
     else:
-        eps = load_npz_episodes(a.episodes)
+        eps, episode_index = load_npz_episodes(a.episodes)
 
     results, solve_s = [], 0.0
     bar = tqdm(total=len(eps), desc="calibrating", unit="ep")
@@ -213,7 +236,7 @@ def main(argv=None) -> dict:
     T_ref = np.mean([e.T_ee_cam_init for e in eps], axis=0)  # the dataset's mean initial pose
     T_ref[:3, :3] = np.linalg.svd(T_ref[:3, :3])[0] @ np.linalg.svd(T_ref[:3, :3])[2]  # project to SO(3)
     counts = flag_outliers(results, T_ref, a.outlier_fraction)
-    write_table(out / "table.jsonl", results)
+    write_table(out / "table.jsonl", results, episode_index)
     ok = [r for r in results if r.status == "ok"]
     summary = dict(
         embodiment=a.embodiment, episodes=len(eps), options=vars(options) | {"crop": str(options.crop)},

@@ -450,21 +450,49 @@ def test_clear_errors(emb):
         calibrate_episodes(emb, [(f, np.zeros(4)), (np.zeros((4, 10, 10, 3), np.uint8), np.zeros(4))], K, T0)
     with pytest.raises(ValueError, match="unknown calibration option"):
         calibrate_episodes(emb, [(f, np.zeros(4))], K, T0, max_iters=3)
+    for bad, match in ((dict(restarts=-1), "restarts must be an int >= 0"), (dict(max_iter=0), "max_iter"),
+                       (dict(n_starts=1.5), "n_starts"), (dict(shrink_capacity=0.0), "shrink_capacity"),
+                       (dict(step_deg=0.0), "step_deg"), (dict(tau_open=0.0), "tau_open")):
+        with pytest.raises(ValueError, match=match):  # before any solve, not a silently skipped one
+            calibrate_episodes(emb, [(f, np.zeros(4))], K, T0, **bad)
+
+
+def _rot_z(deg):
+    c, s = np.cos(np.deg2rad(deg)), np.sin(np.deg2rad(deg))
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
 
 
 def test_flag_outliers_drops_the_furthest_fraction():
     rng = np.random.default_rng(7)
-    T0 = np.eye(4)
+    E = 250  # 2 % of 250: the 5 furthest in translation and the 5 furthest in rotation
+    dist, ang = rng.permutation(E) * 1e-5, rng.permutation(E) * 0.01
+    T_ref = np.stack([_rot_z(a) for a in rng.uniform(-5, 5, E)])  # one initial pose per episode
     res = []
-    for i in range(100):
-        T = np.eye(4)
-        T[:3, 3] = rng.normal(size=3) * 1e-3 * (50 if i == 17 else 1)
+    for i in range(E):
+        T = T_ref[i] @ _rot_z(ang[i])
+        T[:3, 3] += [dist[i], 0.0, 0.0]
         res.append(CalibrationResult(T, 0.05, True, 10, 20, 30, "ok"))
-    res.append(CalibrationResult(np.eye(4), 1.0, False, 0, 0, 0, "only 0 open frames"))
-    counts = flag_outliers(res, T0, fraction=0.01)
-    assert counts["calibrated"] == 100 and counts["outliers"] >= 1
-    assert res[17].outlier and not res[-1].outlier
-    assert sum(r.outlier for r in res) <= 3  # ~1 % in translation, ~1 % in rotation (ties: none)
+    res.insert(3, CalibrationResult(np.eye(4), 1.0, False, 0, 0, 0, "only 0 open frames"))
+    T_ref = np.insert(T_ref, 3, np.eye(4) * 7, axis=0)  # the failed episode's row is not used
+    counts = flag_outliers(res, T_ref, fraction=0.02)
+    want = set(np.argsort(dist)[-5:]) | set(np.argsort(ang)[-5:])
+    got = {i - (i > 3) for i, r in enumerate(res) if r.outlier}
+    assert got == want and not res[3].outlier
+    assert counts["calibrated"] == E and counts["outliers"] == len(want)
+    assert counts["outliers_translation"] == 5 and counts["outliers_rotation"] == 5
+    assert counts["translation_threshold_m"] == pytest.approx(np.sort(dist)[-6], abs=1e-9)
+    # fewer than 1 / fraction episodes: none is 1 % of them; ties with the first kept are kept
+    few = res[:50]
+    assert flag_outliers(few, T_ref[:50], fraction=0.01)["outliers"] == 0
+    assert not any(r.outlier for r in few)
+    same = [CalibrationResult(np.eye(4), 0.05, True, 10, 20, 30, "ok") for _ in range(100)]
+    assert flag_outliers(same, np.eye(4), fraction=0.01)["outliers"] == 0
+    with pytest.raises(ValueError, match="one pose per result"):
+        flag_outliers(res, T_ref[:10])
+    with pytest.raises(ValueError, match="fraction"):
+        flag_outliers(res, np.eye(4), fraction=1.5)
 
 
 def test_table_rows_round_trip(tmp_path):

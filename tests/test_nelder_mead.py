@@ -84,3 +84,35 @@ def test_shrink_compaction_reaches_the_same_minima():
     np.testing.assert_allclose(np.asarray(full.x), np.asarray(centers), atol=2e-3)
     with pytest.raises(ValueError, match="shrink_capacity"):
         nelder_mead_batch(f, jnp.zeros((B, n)), f_at=f_at, shrink_capacity=0.0)
+
+
+def test_shrink_capacity_changes_no_problem_s_steps():
+    """A wait is not an iteration: whatever the capacity, the batch or a problem's place in it,
+    each problem takes the same steps, also when its own max_iter ends the solve."""
+    rng = np.random.default_rng(3)
+    B, n = 16, 6
+    centers = jnp.asarray(rng.uniform(-1, 1, size=(B, n)), jnp.float32)
+
+    def f_at(x, idx):  # a quantised valley (plateaus like 1 - IoU of masks): many shrinks
+        d = x - centers[idx]
+        return jnp.floor((jnp.sum(d ** 2, axis=-1) + 5.0 * (d[:, 1] - d[:, 0] ** 2) ** 2) * 1e4) / 1e4
+
+    kw = dict(step=0.5, max_iter=120, xatol=1e-3, fatol=1e-6, adaptive=True)
+
+    def solve(rows, capacity):
+        return jax.jit(lambda x0: nelder_mead_batch(
+            lambda x: f_at(x, rows), x0, f_at=lambda x, i: f_at(x, rows[i]), shrink_capacity=capacity, **kw,
+        ))(jnp.zeros((len(rows), n)))
+
+    rows = jnp.arange(B)
+    full, capped = solve(rows, 1.0), solve(rows, 1 / B)
+    hit = np.asarray(full.n_iter) == kw["max_iter"]
+    assert 1 <= hit.sum() < B and not np.asarray(full.converged).all()  # the limit binds for some
+    halves = [solve(rows[:8], 1 / 8), solve(rows[8:][::-1], 1 / 8)]  # other batches, other order
+    split = jax.tree.map(lambda a, b: jnp.concatenate([a, b[::-1]]), *halves)
+    for other in (capped, split):
+        for got, want in zip(other[:3], full[:3]):  # x, fun, n_iter (waits excluded)
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        np.testing.assert_array_equal(np.asarray(other.converged), np.asarray(full.converged))
+    assert bool(jnp.all(capped.n_evals >= full.n_evals))  # waits repeat (and count) evaluations
+    assert int(jnp.sum(capped.n_evals)) > int(jnp.sum(full.n_evals))

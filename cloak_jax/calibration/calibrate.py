@@ -14,8 +14,9 @@ axes in the EE frame. The initial simplex steps are 4 mm and 2 deg.
 Batch over episodes: `calibrate_episodes` runs one batch-native Nelder–Mead over all episodes in
 lock-step; the episode axis is sharded across all local devices with `shard_map`, so the same
 call runs on a laptop CPU and on every GPU of a host. Multi-host: call
-`jax.distributed.initialize()` first and give each process its own episode shard (the mesh then
-spans `jax.devices()`); results come back per process.
+`jax.distributed.initialize()` first and give each process its own episodes: each process's
+call shards them over its own `jax.local_devices()` and returns their results (the solve needs
+no communication between episodes).
 """
 
 from __future__ import annotations
@@ -70,7 +71,7 @@ class CalibrationOptions:
     restarts: int = 2  # re-run Nelder–Mead from its result with a fresh simplex (escapes stalls)
     restart_max_iter: int = 150  # iterations of each restart (its simplex is half the size)
     shrink_capacity: float = 0.125  # at most this share of a batch shrinks per iteration (speed)
-    n_starts: int = 1  # independent initial simplices per episode, best kept (x evaluations)
+    n_starts: int = 1  # initial simplices per episode (the others displaced, see _solve_shard), best kept (x evaluations)
     adaptive: bool = True  # Gao & Han's dimension-adaptive Nelder–Mead coefficients
     seed: int = 0  # for the displaced starts
 
@@ -86,6 +87,20 @@ class CalibrationOptions:
             raise ValueError(f"pgt_adapt_step must be in (0, 1] (a fraction of step_mm / step_deg), got {self.pgt_adapt_step!r}")
         if not 0.0 <= float(self.pgt_soft) < 0.5:
             raise ValueError(f"pgt_soft must be in [0, 0.5) (a quantile half-width; 0 = hard target), got {self.pgt_soft!r}")
+        for name, low in (("max_iter", 1), ("restart_max_iter", 1), ("restarts", 0), ("n_starts", 1),
+                          ("supersample", 1), ("min_open_frames", 1)):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= low):
+                raise ValueError(f"{name} must be an int >= {low}, got {v!r}")
+        for name in ("step_mm", "step_deg"):
+            if not float(getattr(self, name)) > 0.0:
+                raise ValueError(f"{name} must be > 0 (the initial simplex's size), got {getattr(self, name)!r}")
+        if not (float(self.xatol) >= 0.0 and float(self.fatol) >= 0.0):
+            raise ValueError(f"xatol and fatol must be >= 0, got {self.xatol!r}, {self.fatol!r}")
+        if not 0.0 < float(self.shrink_capacity) <= 1.0:
+            raise ValueError(f"shrink_capacity must be in (0, 1] (a share of the batch; 1 = off), got {self.shrink_capacity!r}")
+        if not 0.0 < float(self.tau_open) <= 1.0:
+            raise ValueError(f"tau_open must be in (0, 1] (frames with gripper g < tau_open are open), got {self.tau_open!r}")
         if not (isinstance(self.pgt_adapt_bins, int) and self.pgt_adapt_bins >= 2):
             raise ValueError(f"pgt_adapt_bins must be an int >= 2 (the quantile grid 1/bins ... 1), got {self.pgt_adapt_bins!r}")
 
@@ -115,7 +130,7 @@ class CalibrationOptions:
         return dict(tau_open=self.tau_open, **self.mask_kwargs())
 
     def crop_for(self, height: int, width: int) -> Crop:
-        crop = self.crop or Crop.fraction(height, width, top=0.6, left=0.25)
+        crop = self.crop or Crop.fraction(height, width)
         crop.check(height, width)
         return crop
 
@@ -231,7 +246,8 @@ def _solve_shard(renderer, q_open, T0, K, gt, med, std, *, height, width, opts: 
     round-0 target), med / std [E, H, W] (its score maps, for the pose-adapted rounds).
 
     One round: `n_starts` simplices per episode side by side (the first at the round's start,
-    the others displaced by +-step along random axes), each episode's best kept, then `restarts`
+    start j >= 1 displaced by +-step on every axis, one sign pattern per start drawn once from
+    `seed`, the same for every episode and round), each episode's best kept, then `restarts`
     fresh simplices, each half the previous size, around the best point so far. Round 0 fits gt
     from the initial pose; each of the `pgt_adapt_rounds` further rounds re-picks the episode's
     score quantiles against our mask at the current pose (`pseudo_gt.adapt_quantiles`) and
@@ -524,16 +540,35 @@ def calibrate_episode(
 
 
 def flag_outliers(results: list[CalibrationResult], T_ref, fraction: float = 0.01) -> dict:
-    """Flag the calibrated episodes furthest from T_ref (the initial pose) in translation or in
-    geodesic rotation: those above the (1 - fraction) quantile of either. Returns the counts."""
-    ok = [r for r in results if r.status == "ok"]
-    if not ok:
-        return dict(calibrated=0, outliers=0, translation_threshold_m=None, rotation_threshold_deg=None)
-    T = np.stack([r.T_ee_cam for r in ok])
-    dt, dr = pose_errors(T, np.broadcast_to(np.asarray(T_ref), T.shape))
-    qt, qr = np.quantile(dt, 1 - fraction), np.quantile(dr, 1 - fraction)
-    for r, a, b in zip(ok, dt, dr):
-        r.outlier = bool(a > qt or b > qr)
-    n_out = sum(r.outlier for r in ok)
-    return dict(calibrated=len(ok), outliers=int(n_out), translation_threshold_m=float(qt),
-                rotation_threshold_deg=float(qr))
+    """Flag the calibrated episodes furthest from T_ref (the initial pose: [4, 4], or [E, 4, 4]
+    per result) in translation or in geodesic rotation: the furthest `fraction` of the n
+    calibrated ones in each, i.e. floor(fraction * n) per measure (none below 1 / fraction
+    episodes), at most twice that together; an episode tied with the first one kept is kept.
+    Sets each result's `outlier`; returns the counts and the thresholds (flagged: distance
+    strictly above; None when nothing can be flagged)."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"outlier fraction must be in [0, 1) (0.01 = the paper's 1 %), got {fraction!r}")
+    T_ref = np.asarray(T_ref, np.float64)
+    if T_ref.shape not in ((4, 4), (len(results), 4, 4)):
+        raise ValueError(f"T_ref must be [4, 4] or one pose per result [{len(results)}, 4, 4], got {T_ref.shape}")
+    ok = [i for i, r in enumerate(results) if r.status == "ok"]
+    k = int(np.floor(fraction * len(ok) + 1e-9))
+    counts = dict(calibrated=len(ok), outliers=0, outliers_translation=0, outliers_rotation=0,
+                  translation_threshold_m=None, rotation_threshold_deg=None)
+    for r in results:
+        r.outlier = False
+    if not ok or not k:
+        return counts
+    T = np.stack([results[i].T_ee_cam for i in ok])
+    ref = T_ref[ok] if T_ref.ndim == 3 else np.broadcast_to(T_ref, T.shape)
+    flagged = np.zeros(len(ok), bool)
+    for name, d in zip(("translation", "rotation"), pose_errors(T, ref)):
+        threshold = float(np.sort(d)[::-1][k])  # the (k + 1)-th furthest: kept
+        over = d > threshold
+        flagged |= over
+        counts[f"outliers_{name}"] = int(over.sum())
+        counts["translation_threshold_m" if name == "translation" else "rotation_threshold_deg"] = threshold
+    for i, f in zip(ok, flagged):
+        results[i].outlier = bool(f)
+    counts["outliers"] = int(flagged.sum())
+    return counts

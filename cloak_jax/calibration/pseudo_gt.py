@@ -119,8 +119,9 @@ class Crop:
         return (r >= self.top) & (r < self.bottom) & (c >= self.left) & (c < self.right)
 
     @staticmethod
-    def fraction(height: int, width: int, top=0.4, left=0.25, bottom=1.0, right=1.0) -> "Crop":
-        """A crop given as image fractions; the default is DROID's lower part of the wrist view."""
+    def fraction(height: int, width: int, top=0.6, left=0.25, bottom=1.0, right=1.0) -> "Crop":
+        """A crop given as image fractions; the default, rows 60-100 % x columns 25-100 %, is the
+        DROID wrist view's lower part where the gripper always appears (calibration's default)."""
         return Crop(int(round(top * height)), int(round(bottom * height)), int(round(left * width)),
                     int(round(right * width)))
 
