@@ -533,3 +533,26 @@ def test_figure_shows_the_pseudo_gt_the_solver_fitted(monkeypatch):
     assert panel.shape == (90, 4 * 160, 3)
     np.testing.assert_array_equal(seen.pop("quantiles"), [0.25, 0.75])
     assert seen == opts.pseudo_gt_kwargs()
+
+
+def test_cli_npz_episodes_keep_their_episode_index(tmp_path):
+    """`calibrate.py --episodes` rows carry each file's episode_index (not its glob position):
+    the training reader matches calibration rows to episodes by it."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("calibrate_cli", Path(__file__).parents[1] / "experiments" / "calibrate.py")
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    arrays = dict(frames=np.zeros((2, 4, 4, 3), np.uint8), gripper=np.zeros(2), K=np.eye(3), T_ee_cam_init=np.eye(4))
+    for name in ("ep_10.npz", "ep_2.npz"):  # lexical order puts 10 before 2
+        np.savez(tmp_path / name, **arrays)
+    np.savez(tmp_path / "droid_a.npz", episode_index=np.int64(7), **arrays)
+    eps, idx = cli.load_npz_episodes(str(tmp_path / "*.npz"))
+    assert idx == [2, 7, 10] and len(eps) == 3
+    np.savez(tmp_path / "ep_0007.npz", **arrays)  # the same episode twice
+    with pytest.raises(SystemExit, match="episode_index 7 also belongs to"):
+        cli.load_npz_episodes(str(tmp_path / "*.npz"))
+    np.savez(tmp_path / "nameless.npz", **arrays)
+    with pytest.raises(SystemExit, match="no number in the file name"):
+        cli.load_npz_episodes(str(tmp_path / "nameless.npz"))
