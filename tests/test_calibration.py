@@ -277,8 +277,14 @@ def test_recovers_pose_from_exact_masks(emb):
 
 
 def test_sharded_over_four_devices_matches_one(emb, tmp_path):
+    """Same poses and step counts on 4 virtual devices with shrink compaction (1 of each device's
+    2 episodes may shrink per iteration) as on one device without it, with an iteration limit
+    that ends some episodes' solves: neither the device count nor the compaction may change a
+    result."""
     episodes, masks, truths, K, T0 = _oracle_batch(emb, 5, seed=4)  # 5 episodes: padding to 8
-    one = calibrate_episodes(emb, episodes, K, T0, masks=masks, **FAST)
+    opts = dict(FAST, max_iter=40, shrink_capacity=1.0)
+    one = calibrate_episodes(emb, episodes, K, T0, masks=masks, **opts)
+    assert any(r.n_iter == 40 for r in one)  # the limit binds
     np.savez(tmp_path / "in.npz", frames=np.stack([f for f, _ in episodes]), masks=masks, K=K, T0=T0)
     script = textwrap.dedent(f"""
         import os, sys, json
@@ -291,13 +297,15 @@ def test_sharded_over_four_devices_matches_one(emb, tmp_path):
         d = np.load({str(tmp_path / "in.npz")!r})
         eps = [(f, np.zeros(len(f), np.float32)) for f in d["frames"]]
         res = calibrate_episodes(robots.load("franka_robotiq"), eps, d["K"], d["T0"], masks=d["masks"],
-                                 crop=Crop(0, {H}, 0, {W}), max_iter=80, restarts=0, supersample=1)
-        print(json.dumps([r.T_ee_cam.tolist() for r in res]))
+                                 crop=Crop(0, {H}, 0, {W}), max_iter=40, restarts=0, supersample=1,
+                                 shrink_capacity=0.2)
+        print(json.dumps([[r.T_ee_cam.tolist(), r.n_iter] for r in res]))
     """)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
-    four = np.array(json.loads(out.stdout.strip().splitlines()[-1]))
-    np.testing.assert_allclose(four, np.stack([r.T_ee_cam for r in one]), atol=1e-5)
+    four = json.loads(out.stdout.strip().splitlines()[-1])
+    np.testing.assert_allclose(np.array([T for T, _ in four]), np.stack([r.T_ee_cam for r in one]), atol=1e-5)
+    assert [n for _, n in four] == [r.n_iter for r in one]
 
 
 def test_adapt_quantiles_is_the_best_pair_of_its_grid():
