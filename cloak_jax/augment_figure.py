@@ -109,9 +109,12 @@ def render_augment_grid(
     n_samples: int = 11,
     patch_size: int = 14,
     n_cols: int = 4,
+    pad_rows: tuple[int, int] = (0, 0),
 ) -> plt.Figure:
     """Figure of the source (first tile) and `n_samples` augmentations; sample i augments
-    source i mod N with its own key from `jax.random.split(key, n_samples)`."""
+    source i mod N with its own key from `jax.random.split(key, n_samples)`. pad_rows: the
+    letterbox padding rows of letterboxed images (`augment.letterbox_pad_rows`): augmentation on
+    the image band, padding out of the patch vote, as in training."""
     images, masks = np.asarray(images), np.asarray(masks)
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
         raise ValueError(f"images must be [N, H, W, 3] uint8, got {images.shape} {images.dtype}")
@@ -120,10 +123,12 @@ def render_augment_grid(
     if n_samples < 1:
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
     src = np.arange(n_samples) % images.shape[0]
-    imgs_aug, masks_aug = augment_batch(jax.random.split(key, n_samples), images[src], masks[src], config)
+    pad_rows = tuple(int(r) for r in pad_rows)
+    imgs_aug, masks_aug = augment_batch(jax.random.split(key, n_samples), images[src], masks[src], config,
+                                        pad_rows=pad_rows)
     imgs_aug, masks_aug = np.asarray(imgs_aug), np.asarray(masks_aug)
-    patches_aug = np.asarray(patch_mask(masks_aug, patch_size))
-    patches_src = np.asarray(patch_mask(masks[:1], patch_size))[0]
+    patches_aug = np.asarray(patch_mask(masks_aug, patch_size, pad_rows=pad_rows))
+    patches_src = np.asarray(patch_mask(masks[:1], patch_size, pad_rows=pad_rows))[0]
 
     tiles = [(_tile(images[0], masks[0], masks[0], patches_src, patch_size), "source M")]
     for i in range(n_samples):
@@ -154,10 +159,11 @@ def save_augment_grid(
     n_samples: int = 11,
     patch_size: int = 14,
     n_cols: int = 4,
+    pad_rows: tuple[int, int] = (0, 0),
 ) -> pathlib.Path:
     """Write `render_augment_grid(...)` to the PNG `path`; returns the path."""
     path = pathlib.Path(path)
-    fig = render_augment_grid(key, images, masks, config, n_samples, patch_size, n_cols)
+    fig = render_augment_grid(key, images, masks, config, n_samples, patch_size, n_cols, pad_rows)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)

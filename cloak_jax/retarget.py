@@ -229,15 +229,16 @@ def tip_targets(pl: Plan, fa: ik.Frames, g_a, g_b) -> tuple[Float[Array, "3 3"],
     return fa.pos, rot
 
 
-def _solve_one(ma, mb, pl: Plan, q_a, q_b0, g_b, n_iters: int, wrist: str, fingers: str):
+def _solve_one(ma, mb, pl: Plan, q_a, q_b0, g_b, n_iters: int, wrist: str, fingers: str, q_wrist=None):
     """IK of b's tips onto a's tips at q_a, from q_b0 (also the posture target); b's qpos.
 
     fingers="set": b's finger DOFs are pinned at q_b0's values (their limits collapse to that
-    value, so the exact box step never moves them) and only the arm solves.
+    value, so the exact box step never moves them) and only the arm solves. wrist="initial":
+    the wrist regularizer keeps b's flange orientation at q_wrist (default q_b0).
     """
     pos, rot = tip_targets(pl, ik.frames(ma, pl.a.kin, q_a), g_of_q(pl.a, q_a), g_b)
-    if wrist == "initial":  # the wrist regularizer keeps b's starting wrist orientation instead
-        rot = rot.at[2].set(ik.frames(mb, pl.b.kin, q_b0).rot[2])
+    if wrist == "initial":  # the wrist regularizer keeps b's initial wrist orientation instead
+        rot = rot.at[2].set(ik.frames(mb, pl.b.kin, q_b0 if q_wrist is None else q_wrist).rot[2])
     kn = pl.b.kin
     if fingers == "set":
         pin = pl.b.ee_dofs > 0
@@ -264,7 +265,8 @@ def _src2trg_core(ms, mt, pl: Plan, q_src_chunk, q_trg_now, *, src, trg, n_iters
     def solve(q_a, q_b0, g):
         if fingers == "set":
             q_b0 = _set_gripper(trg, q_b0, g)
-        return _set_gripper(trg, _solve_one(ms, mt, pl, q_a, q_b0, g, n_iters, wrist, fingers), g)
+        # wrist="initial": the chunk's initial wrist (q_trg_now), also when chained
+        return _set_gripper(trg, _solve_one(ms, mt, pl, q_a, q_b0, g, n_iters, wrist, fingers, q_trg_now), g)
 
     if chain:  # each step warm-starts from the previous step's solution
 
@@ -279,8 +281,11 @@ def _src2trg_core(ms, mt, pl: Plan, q_src_chunk, q_trg_now, *, src, trg, n_iters
 @functools.partial(jax.jit, static_argnames=("src", "trg", "n_iters", "grip", "wrist", "fingers"))
 def _trg2src_core(mt, ms, pl: Plan, q_trg, q_src_prev, *, src, trg, n_iters, grip, wrist, fingers):
     """[nq_t], [nq_s] -> [nq_s]; here plan a = target (tips measured), b = source (solved)."""
-    g_t = g_of_q(pl.a, q_trg)
-    g_src = g_of_width(pl.b, width_of_g(pl.a, g_t)) if grip == "width" else g_t
+    if grip == "width":  # the measured distance between the target's tips (FK), not a g read off its joints
+        tips = ik.frames(mt, pl.a.kin, q_trg).pos
+        g_src = g_of_width(pl.b, jnp.linalg.norm(tips[0] - tips[1]))
+    else:
+        g_src = g_of_q(pl.a, q_trg)
     q0 = _set_gripper(src, q_src_prev, g_src)  # gripper at its analytic opening from the start
     return _set_gripper(src, _solve_one(mt, ms, pl, q_trg, q0, g_src, n_iters, wrist, fingers), g_src)
 

@@ -47,7 +47,7 @@ from tqdm import tqdm  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from cloak_jax import mj_render, raster, robots  # noqa: E402
+from cloak_jax import augment, mj_render, raster, robots  # noqa: E402
 from cloak_jax.augment_figure import save_augment_grid  # noqa: E402
 from cloak_jax.calibration import calibrate_episodes, flag_outliers, pose_errors, write_table  # noqa: E402
 from cloak_jax.calibration.figure import save_calibration_figure  # noqa: E402
@@ -145,7 +145,8 @@ def stage_augment(out: Path, calibrated: list) -> None:
         images.append(np.asarray(letterbox(jnp.asarray(e.frames[i]), 224, 224)))
         m = np.asarray(raster.render_mask(src, e.qpos[i], r.T_ee_cam, K224, 224, 224, dilate_px=1))
         masks.append(m & np.asarray(letterbox_band(H, W, 224, 224)))  # the padding rows hold no gripper
-    save_augment_grid(out / "augment.png", jax.random.key(0), np.stack(images), np.stack(masks), n_samples=7)
+    save_augment_grid(out / "augment.png", jax.random.key(0), np.stack(images), np.stack(masks), n_samples=7,
+                      pad_rows=augment.letterbox_pad_rows((H, W)))  # augment the image band, as in training
     print(f"  wrote {out / 'augment.png'}")
 
 

@@ -283,6 +283,28 @@ def test_edge_cases(edge_cases):
         np.testing.assert_array_equal(np.asarray(m_i), out_mask[i])
 
 
+def test_letterbox_padding_is_left_alone(edge_cases):
+    """pad_rows: the kernel runs on the band between the padding rows only; the padding comes
+    back unchanged and unmasked, and the band is what the kernel makes of the band alone."""
+    keys, images, masks = edge_cases
+    top, bottom = 7, 5
+    pad_img = np.zeros((4, top + H + bottom, W, 3), images.dtype)
+    pad_img[:, top:top + H] = images
+    pad_mask = np.zeros((4, top + H + bottom, W), bool)
+    pad_mask[:, top:top + H] = masks
+    pad_mask[:, :top] = True  # a mask reaching into the padding is cut there
+    img, m = (np.asarray(x) for x in A.augment_batch(keys, jnp.asarray(pad_img), jnp.asarray(pad_mask),
+                                                    pad_rows=(top, bottom)))
+    ref_img, ref_m = (np.asarray(x) for x in A.augment_batch(keys, jnp.asarray(images), jnp.asarray(masks)))
+    np.testing.assert_array_equal(img[:, top:top + H], ref_img)
+    np.testing.assert_array_equal(m[:, top:top + H], ref_m)
+    np.testing.assert_array_equal(img[:, :top], pad_img[:, :top])
+    np.testing.assert_array_equal(img[:, top + H:], pad_img[:, top + H:])
+    assert not m[:, :top].any() and not m[:, top + H:].any()
+    with pytest.raises(ValueError, match="pad_rows"):
+        A.augment_batch(keys, jnp.asarray(images), jnp.asarray(masks), pad_rows=(H, 0))
+
+
 def test_float_image_empty_mask_no_nan():
     image = jnp.linspace(0.0, 1.0, 16 * 16 * 3, dtype=jnp.float32).reshape(16, 16, 3)
     p = A.sample_params(jax.random.key(0), jnp.zeros((16, 16), bool))
@@ -344,15 +366,29 @@ def test_patch_mask_row_major_and_reference():
 def test_patch_mask_letterbox_padding():
     assert A.letterbox_pad_rows((180, 320)) == (49, 49)
     assert A.letterbox_pad_rows((182, 320)) == (48, 49)  # 127 rows: odd padding
+    pad = A.letterbox_pad_rows((180, 320))
     empty = jnp.zeros((224, 224), bool)
-    assert not np.asarray(A.patch_mask(empty, 14)).any()  # default: padding unmasked (openpi)
-    out = np.asarray(A.patch_mask(empty, 14, masked_pad_rows=(49, 49))).reshape(16, 16)
+    assert not np.asarray(A.patch_mask(empty, 14)).any()
+    assert not np.asarray(A.patch_mask(empty, 14, pad_rows=pad)).any()  # padding-only patches: unmasked (openpi)
+    # Patch row 12 (rows 168-181) is 7 image rows (168-174) + 7 padding rows: the gripper entering
+    # the view there must be maskable. 50 of its 98 image pixels masked: more than half.
+    m = np.zeros((224, 224), bool)
+    m[168:175, 0:7] = True  # 49 pixels in patch (12, 0): exactly half of 98, not masked
+    m[168:175, 14:22] = True  # 56 pixels in patch (12, 1)
+    m[40:49, 28:42] = True  # padding rows of patch (3, 2): not voting
+    out = np.asarray(jax.jit(lambda x: A.patch_mask(x, 14, pad_rows=pad))(jnp.asarray(m))).reshape(16, 16)
+    assert out[12, 1] and not out[12, 0] and not out[3, 2] and out.sum() == 1
+    assert not np.asarray(A.patch_mask(jnp.asarray(m), 14)).any()  # the plain vote over 196 misses it
+    # pad_policy="masked": padding counts as masked pixels
+    out = np.asarray(A.patch_mask(empty, 14, pad_rows=pad, pad_policy="masked")).reshape(16, 16)
     np.testing.assert_array_equal(out.all(axis=1), [True] * 3 + [False] * 10 + [True] * 3)
     assert not out[3:13].any()  # rows 3 and 12 hold 98 padding pixels: exactly half
     m = np.zeros((224, 224), bool)
     m[50, 0] = True  # one more masked pixel in patch (3, 0) (rows 42-55) tips its vote
-    out = np.asarray(A.patch_mask(jnp.asarray(m), 14, masked_pad_rows=(49, 49))).reshape(16, 16)
+    out = np.asarray(A.patch_mask(jnp.asarray(m), 14, pad_rows=pad, pad_policy="masked")).reshape(16, 16)
     assert out[3, 0] and not out[3, 1:].any()
+    with pytest.raises(ValueError, match="pad_policy"):
+        A.patch_mask(empty, 14, pad_rows=pad, pad_policy="ignore")
 
 
 # ---------------------------------------------------------------- Overlap baseline
@@ -447,8 +483,8 @@ def test_input_errors():
         A.patch_mask(jnp.zeros((224, 224), bool), 14.0)
     with pytest.raises(TypeError, match="bool"):
         A.patch_mask(jnp.zeros((224, 224), jnp.float32), 14)
-    with pytest.raises(ValueError, match="masked_pad_rows"):
-        A.patch_mask(jnp.zeros((224, 224), bool), 14, masked_pad_rows=(200, 49))
+    with pytest.raises(ValueError, match="pad_rows"):
+        A.patch_mask(jnp.zeros((224, 224), bool), 14, pad_rows=(200, 49))
     with pytest.raises(ValueError, match="pads columns"):
         A.letterbox_pad_rows((320, 180))
     with pytest.raises(ValueError, match="target"):

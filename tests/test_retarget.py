@@ -90,12 +90,23 @@ def test_fingers_are_the_targets_own_mapping_at_the_matched_width(src, trip):
 
 
 def test_trg2src_gripper_is_analytic_from_tip_distance(src, trip):
-    trg, _, _, q_trg, q_back = trip
+    trg, q_src, _, q_trg, q_back = trip
+    q_src_prev = q_src[:-1]
     w_trg = np.linalg.norm(np.diff(_tips(trg, q_trg), axis=1)[:, 0], axis=-1)
     w_back = np.linalg.norm(np.diff(_tips(src, q_back), axis=1)[:, 0], axis=-1)
     np.testing.assert_allclose(w_back, w_trg, atol=1e-3)
     g = np.asarray([rt.g_of_q(rt.side(src), q) for q in q_back])
     np.testing.assert_allclose(q_back, np.asarray(src.qpos(q_back[:, src.arm_qadr], g)), atol=1e-6)
+    # Off the opening mapping (a finger stalled on an object): still the measured tip distance.
+    rng = np.random.default_rng(0)
+    m, fingers = trg.mj_model, np.setdiff1d(np.arange(trg.nq), trg.arm_qadr)
+    q_off = q_trg.copy()
+    q_off[:, fingers] = rng.uniform(m.jnt_range[fingers, 0], m.jnt_range[fingers, 1], (H, len(fingers)))
+    w_off = np.linalg.norm(np.diff(_tips(trg, q_off), axis=1)[:, 0], axis=-1)
+    q_src_off = np.asarray(rt.trg2src(trg, src, q_off, q_src_prev, weights=W_T2S))
+    w_src = np.linalg.norm(np.diff(_tips(src, q_src_off), axis=1)[:, 0], axis=-1)
+    widths = np.asarray(rt.side(src).width)
+    np.testing.assert_allclose(w_src, np.clip(w_off, widths.min(), widths.max()), atol=1e-3)
 
 
 @pytest.mark.parametrize("name", ["franka_robotiq", "franka_umi", "franka_hand", "yam"])

@@ -198,15 +198,31 @@ def augment(
     return apply(sample_params(key, mask, config), image, mask)
 
 
-@functools.partial(jax.jit, static_argnames="config")
+@functools.partial(jax.jit, static_argnames=("config", "pad_rows"))
 def augment_batch(
     keys: PRNGKeyArray,
     images: Num[Array, "b h w c"],
     masks: Bool[Array, "b h w"],
     config: AugmentConfig = AugmentConfig(),
+    *,
+    pad_rows: tuple[int, int] = (0, 0),
 ) -> tuple[Num[Array, "b h w c"], Bool[Array, "b h w"]]:
-    """`augment` vmapped over a batch, jitted: one key per example (keys [B] or raw [B, 2])."""
+    """`augment` vmapped over a batch, jitted: one key per example (keys [B] or raw [B, 2]).
+
+    pad_rows: (top, bottom) rows of letterbox padding (`letterbox_pad_rows`). The augmentation
+    then runs on the image band between them alone (roll-fill from the scene, never from the
+    padding; capsules anchored on the mask's boundary inside the view; offsets and sizes of the
+    band) and the padding comes back unchanged and unmasked.
+    """
     checks.check_image_mask(images, masks, batched=True)
     checks.check_batch(keys, images.shape[0])
     checks.check_config(config)
-    return jax.vmap(lambda k, i, m: augment(k, i, m, config))(keys, images, masks)
+    h = images.shape[1]
+    top, bottom = pad_rows
+    if not (isinstance(top, int) and isinstance(bottom, int) and top >= 0 and bottom >= 0 and top + bottom < h):
+        raise ValueError(f"pad_rows must be two ints >= 0 leaving image rows of the H = {h} frame, got {pad_rows!r}")
+    rows = slice(top, h - bottom)
+    img_b, mask_b = jax.vmap(lambda k, i, m: augment(k, i, m, config))(keys, images[:, rows], masks[:, rows])
+    if (top, bottom) == (0, 0):
+        return img_b, mask_b
+    return images.at[:, rows].set(img_b), jnp.zeros_like(masks).at[:, rows].set(mask_b)

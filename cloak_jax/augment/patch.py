@@ -6,18 +6,21 @@ order of the ViT's patch tokens: index = patch_row * (W / P) + patch_col; 224 / 
 
 Letterbox padding. openpi letterboxes DROID's 180 x 320 wrist frames to 224 x 224
 (`resize_with_pad`): 126 image rows with 49 rows of black padding top and bottom, and pi0.5
-sees the padding patches as ordinary, unmasked black tokens. By default `patch_mask` does the
-same: padding carries no embodiment, so it cannot leak the source gripper (the only thing Cloak
-masks), and keeping the padding tokens unmasked keeps the token set the pretrained encoder was
-trained on. `masked_pad_rows=(top, bottom)` instead counts those rows as masked pixels in the
-vote; with 49 rows and P = 14, patch rows 0-2 and 13-15 are then masked, while rows 3 and 12
-(7 padding rows = 98 of 196 pixels) are masked only if one more pixel of them is.
+sees the padding patches as ordinary, unmasked black tokens. Padding carries no embodiment, but
+with 49 rows and P = 14 the patch rows 3 and 12 are half padding (7 rows) and half image: under
+a plain vote over all 196 pixels a patch of row 12 — where the gripper enters the view — could
+never be masked (at most 98 masked pixels), so the gripper would stay visible there. Give
+`pad_rows=(top, bottom)` (`letterbox_pad_rows`) and the padding is left out of the vote (default
+`pad_policy="exclude"`): a patch is masked when more than half of its *image* pixels are, and a
+patch of padding only stays unmasked, the token set the pretrained encoder was trained on.
+`pad_policy="masked"` instead counts padding pixels as masked (padding-only patches masked too).
 """
 
 from __future__ import annotations
 
 import einops
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool
 
 from cloak_jax.augment import checks
@@ -41,13 +44,16 @@ def patch_mask(
     mask: Bool[Array, "*b h w"],
     patch_size: int,
     *,
-    masked_pad_rows: tuple[int, int] = (0, 0),
+    pad_rows: tuple[int, int] = (0, 0),
+    pad_policy: str = "exclude",
 ) -> Bool[Array, "*b n_patches"]:
     """Majority-vote `mask` [..., H, W] bool down to the P x P patch grid, flattened row-major.
 
-    patch_size: P in px; it must divide H and W. masked_pad_rows: (top, bottom) rows of
-    letterbox padding to count as masked pixels; default (0, 0) feeds padding unmasked like
-    openpi (module docstring). Returns [..., (H / P) * (W / P)] bool, True = masked patch.
+    patch_size: P in px; it must divide H and W. pad_rows: (top, bottom) rows of letterbox
+    padding (`letterbox_pad_rows`); pad_policy: "exclude" leaves them out of the vote (a patch is
+    masked when more than half of its image pixels are; padding-only patches never), "masked"
+    counts them as masked pixels (module docstring). Returns [..., (H / P) * (W / P)] bool,
+    True = masked patch.
     """
     if not (hasattr(mask, "dtype") and mask.dtype == bool):
         raise TypeError(f"mask must be a bool array [..., H, W], got dtype {getattr(mask, 'dtype', type(mask))}")
@@ -58,16 +64,24 @@ def patch_mask(
         raise ValueError(f"patch_size must be a positive int, got {patch_size!r}")
     if h % patch_size or w % patch_size:
         raise ValueError(f"patch_size {patch_size} must divide the mask's H x W = {h} x {w}")
-    top, bottom = masked_pad_rows
+    top, bottom = pad_rows
     if not (isinstance(top, int) and isinstance(bottom, int) and top >= 0 and bottom >= 0 and top + bottom <= h):
-        raise ValueError(f"masked_pad_rows must be two ints >= 0 summing to <= H = {h}, got {masked_pad_rows!r}")
+        raise ValueError(f"pad_rows must be two ints >= 0 summing to <= H = {h}, got {pad_rows!r}")
+    if pad_policy not in ("exclude", "masked"):
+        raise ValueError(f"pad_policy must be 'exclude' (padding left out of the vote) or 'masked', got {pad_policy!r}")
 
+    rows = np.arange(h)
+    pad = ((rows < top) | (rows >= h - bottom))[:, None] & np.ones((1, w), bool)  # [h, w], static
     mask = jnp.asarray(mask)
-    if top or bottom:
-        rows = jnp.arange(h)
-        mask = mask | ((rows < top) | (rows >= h - bottom))[:, None]
-    counts = einops.reduce(
-        mask.astype(jnp.int32), "... (hp p) (wp q) -> ... (hp wp)", "sum", p=patch_size, q=patch_size
-    )
+
+    def count(m):
+        return einops.reduce(m, "... (hp p) (wp q) -> ... (hp wp)", "sum", p=patch_size, q=patch_size)
+
+    if pad_policy == "masked":
+        counts = count((mask | pad).astype(jnp.int32))
+        voters = patch_size * patch_size
+    else:
+        counts = count((mask & ~pad).astype(jnp.int32))
+        voters = count((~pad).astype(np.int32))  # image pixels per patch [n_patches] (numpy, static)
     assert counts.shape == (*mask.shape[:-2], (h // patch_size) * (w // patch_size))
-    return 2 * counts > patch_size * patch_size  # strictly more than half
+    return 2 * counts > voters  # strictly more than half of the voting pixels (none: unmasked)

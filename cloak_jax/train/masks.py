@@ -3,7 +3,12 @@
 No mask is stored on disk: every step renders each sample's source mask from its gripper state
 and its episode's `T_ee_cam`, straight into the letterboxed 224 x 224 frame the ViT sees
 (`letterbox_intrinsics`: the exact silhouette at the letterboxed pixel centres), dilated by
-`mask_dilate_px` and cut to the image band (letterbox padding is never masked).
+`mask_dilate_px` and cut to the image band (letterbox padding is never masked). Augmentation
+and roll-fill run on the image band alone (126 x 224 for DROID), then go back into the frame:
+fill pixels come from the scene, never from the black padding, capsules anchor on the mask's
+boundary inside the view, and roll offsets are fractions of the band. The patch vote leaves the
+padding out (`patch_mask(pad_rows=...)`): a patch half padding, half image is masked when more
+than half of its image pixels are.
 
 `MaskPipeline` is a host wrapper + traceable call: its constructor loads the embodiments, builds
 the (cached) rasterizer and, for the overlap variant, the target masks' SDFs; `__call__` is
@@ -27,7 +32,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, UInt8
 
 from cloak_jax import augment, raster, robots
-from cloak_jax.letterbox import letterbox_band, letterbox_intrinsics
+from cloak_jax.letterbox import letterbox_band, letterbox_geometry, letterbox_intrinsics
 from cloak_jax.train.config import TrainConfig
 
 
@@ -58,6 +63,13 @@ class MaskPipeline:
         self.size, self.patch_size = int(image_size), int(patch_size)
         self.dilate_px = int(config.mask_dilate_px)
         src_hw = tuple(config.wrist_src_hw)
+        geo = letterbox_geometry(*src_hw, self.size, self.size)
+        (rh, rw), top, left = geo.resized_hw, geo.pad_top, geo.pad_left
+        self.band_rows, self.band_cols = slice(top, top + rh), slice(left, left + rw)  # the image band
+        self.pad_rows = (top, self.size - top - rh)
+        if left or rw != self.size:
+            raise ValueError(f"wrist_src_hw {src_hw} letterboxes to {self.size} x {self.size} with padding columns; "
+                             f"only wide frames (padding rows, like DROID's 180 x 320) are supported")
         if self.variant == "nomask":
             return
         self.embodiment = robots.load(config.source_embodiment)
@@ -108,30 +120,35 @@ class MaskPipeline:
         if wrist.shape[1:3] != (self.size, self.size):
             raise ValueError(f"wrist images are {wrist.shape}, expected letterboxed [b, {self.size}, {self.size}, 3]")
         src = source_mask
+        vote = lambda m: augment.patch_mask(m, self.patch_size, pad_rows=self.pad_rows)  # noqa: E731
         if self.variant == "nomask":
             none = jnp.zeros((b, self.size, self.size), bool)
-            return WristMasks(wrist, none, none, augment.patch_mask(none, self.patch_size))
+            return WristMasks(wrist, none, none, vote(none))
         keys = jax.random.split(key, b)  # one key per sample
         aug = self.augment_config
+        src = src & self.band
         if not train:  # construction only, as at deployment: no fill, no augmentation
             mask = src
             if self.variant == "overlap":
                 mask = src | jax.vmap(self._target)(keys, jnp.clip(gripper, 0.0, 1.0))
-            image = wrist
-        elif self.variant == "cloak":
-            image, mask = augment.augment_batch(keys, wrist, src, aug)
-        elif self.variant == "noaug":  # roll-fill only: (dh, dw) ~ U{ceil(H/3) .. floor(2H/3)} per axis
-            (hl, hh), (wl, wh) = aug.roll_bounds(self.size), aug.roll_bounds(self.size)
+            return WristMasks(wrist, src, mask & self.band, vote(mask & self.band))
+        rows, cols = self.band_rows, self.band_cols
+        img_b, src_b = wrist[:, rows, cols], src[:, rows, cols]  # the image band: [b, 126, 224] for DROID
+        if self.variant == "cloak":  # (= augment_batch(keys, wrist, src, aug, pad_rows=self.pad_rows))
+            img_b, mask_b = augment.augment_batch(keys, img_b, src_b, aug)
+        elif self.variant == "noaug":  # roll-fill only: (dh, dw) ~ U{ceil(H/3) .. floor(2H/3)} per band axis
+            (hl, hh), (wl, wh) = aug.roll_bounds(img_b.shape[1]), aug.roll_bounds(img_b.shape[2])
             roll = jax.random.randint(key, (b, 2), jnp.array([hl, wl]), jnp.array([hh, wh]) + 1)
-            image, mask = jax.vmap(augment.roll_fill)(wrist, src, roll), src
+            img_b, mask_b = jax.vmap(augment.roll_fill)(img_b, src_b, roll), src_b
         else:  # overlap: M' = M u T(g), disks removed, roll-fill on M
             def one(k, img, m, gg):
                 k_target, k_aug = jax.random.split(k)
-                return augment.overlap_augment(k_aug, img, m, self._target(k_target, gg), aug)
+                return augment.overlap_augment(k_aug, img, m, self._target(k_target, gg)[rows, cols], aug)
 
-            image, mask = jax.vmap(one)(keys, wrist, src, jnp.clip(gripper, 0.0, 1.0))
-        mask = mask & self.band  # capsules / T(g) may reach the letterbox padding: never masked
-        return WristMasks(image, src, mask, augment.patch_mask(mask, self.patch_size))
+            img_b, mask_b = jax.vmap(one)(keys, img_b, src_b, jnp.clip(gripper, 0.0, 1.0))
+        image = wrist.at[:, rows, cols].set(img_b)
+        mask = jnp.zeros_like(src).at[:, rows, cols].set(mask_b)  # letterbox padding: never masked
+        return WristMasks(image, src, mask, vote(mask))
 
     def _target(self, key: jax.Array, g: Float[Array, ""]) -> Bool[Array, "h w"]:
         """T(g) of one known target, drawn uniformly from `overlap_targets`."""

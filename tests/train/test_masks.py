@@ -54,7 +54,8 @@ def test_cloak_source_masks_are_the_rasterizers(toy):
     assert ref.any(axis=(1, 2)).all(), "every toy frame shows the gripper"
     for out in (tr, ev):
         np.testing.assert_array_equal(np.asarray(out.source_mask), ref)
-        np.testing.assert_array_equal(np.asarray(out.patch_mask), np.asarray(augment.patch_mask(out.mask, 14)))
+        np.testing.assert_array_equal(np.asarray(out.patch_mask),  # padding rows out of the vote
+                                      np.asarray(augment.patch_mask(out.mask, 14, pad_rows=(49, 49))))
     # training: roll-fill only inside the source mask, and the mask was augmented
     outside = ~ref[..., None]
     np.testing.assert_array_equal(np.where(outside, np.asarray(tr.wrist), 0), np.where(outside, b["wrist"], 0))
@@ -70,11 +71,18 @@ def test_cloak_augmentation_is_the_augment_kernel_with_per_sample_keys(toy):
     ref = reference_masks(b, get_config("debug_cloak").mask_dilate_px)
     f = from_source("cloak", True)
     out = f(key, b["wrist"], ref, b["qpos_src"][:, 7])
-    img, mask = augment.augment_batch(jax.random.split(key, 4), jnp.asarray(b["wrist"]), jnp.asarray(ref))
+    # the kernel on the image band alone (rows 49-174), pasted back: fill from the scene, not the padding
+    img, mask = augment.augment_batch(jax.random.split(key, 4), jnp.asarray(b["wrist"][:, 49:175]),
+                                      jnp.asarray(ref[:, 49:175]))
+    want_img, want_mask = b["wrist"].copy(), np.zeros_like(ref)
+    want_img[:, 49:175], want_mask[:, 49:175] = np.asarray(img), np.asarray(mask)
     band = np.asarray(letterbox_band(180, 320, 224, 224))
-    np.testing.assert_array_equal(np.asarray(out.mask), np.asarray(mask) & band)  # padding never masked
-    assert not np.asarray(out.mask)[:, ~band.any(1)].any()
-    np.testing.assert_array_equal(np.asarray(out.wrist), np.asarray(img))
+    np.testing.assert_array_equal(np.asarray(out.mask), want_mask)
+    assert not np.asarray(out.mask)[:, ~band.any(1)].any()  # padding never masked
+    np.testing.assert_array_equal(np.asarray(out.wrist), want_img)
+    np.testing.assert_array_equal(np.asarray(out.wrist)[:, ~band.any(1)], b["wrist"][:, ~band.any(1)])
+    filled = np.asarray(out.wrist)[ref & (b["wrist"].max(-1) > 0)]
+    assert (filled.max(-1) > 0).mean() > 0.9  # the body filled with scene: hardly any black padding pixel
     other = f(jax.random.key(4), b["wrist"], ref, b["qpos_src"][:, 7])
     assert (np.asarray(other.mask) != np.asarray(out.mask)).any(), "different keys, different augmentations"
 
