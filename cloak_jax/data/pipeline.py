@@ -16,9 +16,10 @@ L = max_token_len; H = action_horizon = 16):
   episode_index int32   [B]
   frame_index   int32   [B]
 
-Images stay uint8 (the model wants float [-1, 1]: x / 127.5 - 1 on device). The mask of the
-wrist image is rendered at the 180 x 320 source resolution from (qpos_src, T_ee_cam) and
-letterboxed with the same `cloak_jax.letterbox`, so it stays aligned with `wrist`.
+Images stay uint8 (the model wants float [-1, 1]: x / 127.5 - 1 on device). No mask is loaded:
+the train step renders the wrist mask from (qpos_src, T_ee_cam) straight into the letterboxed
+224 x 224 frame (`cloak_jax.train.masks`: intrinsics letterboxed with `cloak_jax.letterbox`, the
+same geometry that letterboxes `wrist`), so it stays aligned with it.
 
 Pipeline (grain `DataLoader`): IndexSampler over the split's frames (shuffled by `seed`,
 sharded by `jax.process_index()` / `jax.process_count()`), the data source decodes the two

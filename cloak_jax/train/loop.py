@@ -79,6 +79,12 @@ def _loader_data(config: TrainConfig, model_config) -> Data:
                           seed=config.seed, max_token_len=model_config.max_token_len, val_fraction=config.val_fraction,
                           read_threads=config.data_read_threads, worker_count=config.data_workers)
     episodes = cdata.open_episodes(dc)
+    wrist = episodes.meta.info["features"][episodes.layout.wrist]
+    hw = tuple(int(x) for x in wrist.get("shape", [])[:2])
+    if hw and hw != tuple(config.wrist_src_hw):  # the masks' geometry comes from wrist_src_hw
+        raise ValueError(f"{root}: the wrist video {episodes.layout.wrist!r} is {hw[0]} x {hw[1]} but the config's "
+                         f"wrist_src_hw is {tuple(config.wrist_src_hw)}: the rendered masks would not line up; "
+                         f"set wrist_src_hw = {list(hw)} (and the intrinsics for that size)")
     if not cdata.normalization.default_path(root).is_file() and dc.norm_stats is None:
         cdata.write_norm_stats(dc, episodes)
     train = iter(cdata.make_loader(dc, "train", episodes=episodes))

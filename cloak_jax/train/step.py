@@ -60,9 +60,20 @@ def lr_schedule(config: TrainConfig) -> optax.Schedule:
         decay_steps=config.decay_steps, end_value=config.learning_rate * config.end_lr_frac)
 
 
+def decays(path) -> bool:
+    """Whether AdamW's weight decay applies to the parameter at `path` (a pytree key path): the
+    weight matrices and embeddings, not biases, LayerNorm / RMSNorm scales (`*bias`, `*scale`,
+    `*norm`). By name, because stacked layers give every per-layer bias or scale a leading layer
+    axis, so a "2-D or more" rule would decay them too."""
+    keys = [str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))) for k in path]
+    name = next((k for k in reversed(keys) if k not in ("value", "raw_value") and not k.isdigit()), "")
+    return not name.endswith(("bias", "scale", "norm"))
+
+
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """Global-norm clipping, then AdamW (decoupled weight decay on >= 2-D params only)."""
-    decay_mask = lambda params: jax.tree.map(lambda x: x.ndim >= 2, params)  # noqa: E731
+    """Global-norm clipping, then AdamW (decoupled weight decay on weight matrices and
+    embeddings only: `decays`)."""
+    decay_mask = lambda params: jax.tree_util.tree_map_with_path(lambda p, _: decays(p), params)  # noqa: E731
     return optax.chain(
         optax.clip_by_global_norm(config.clip_grad_norm),
         optax.adamw(lr_schedule(config), b1=config.b1, b2=config.b2, weight_decay=config.weight_decay,
@@ -168,7 +179,8 @@ def make_eval_step(config: TrainConfig, model_config: ModelConfig, graphdef, pip
 
     Masks: construction only (`pipeline(train=False)`). metrics: val_loss (flow matching, the
     same noise for a given rng), val_action_mse (mean squared error of a chunk sampled with
-    `num_sample_steps` Euler steps against the batch's actions, in normalized units).
+    `num_sample_steps` Euler steps against the batch's actions, in normalized units, over the
+    robot's action dims only, not the model's padding to `action_dim`).
     """
     loss_fn = _loss_fn(graphdef, 1)
 
@@ -179,7 +191,8 @@ def make_eval_step(config: TrainConfig, model_config: ModelConfig, graphdef, pip
         mb = model_batch(model_config, batch, wm)
         loss = loss_fn(params, k_loss, mb)
         pred = nnx.merge(graphdef, params).sample_actions(k_sample, mb.observation)
-        return {"val_loss": loss, "val_action_mse": jnp.mean(jnp.square(pred - mb.actions))}
+        a = batch["actions"].shape[-1]  # the robot's action dims, not the model's zero padding
+        return {"val_loss": loss, "val_action_mse": jnp.mean(jnp.square(pred[..., :a] - mb.actions[..., :a]))}
 
     return evaluate
 

@@ -203,3 +203,16 @@ def test_batch_sheet(config, tmp_path):
     img = cv2.imread(str(batch_sheet(b, tmp_path / "sheet.png")))
     assert img.shape == (4 * (22 + 224), 2 * 224, 3)
     np.testing.assert_array_equal(img[22:22 + 224, :224, ::-1], b["wrist"][0])  # lossless PNG of the model input
+
+
+def test_training_refuses_a_wrist_video_of_another_size(tiny):
+    """The masks' geometry comes from the config's wrist_src_hw: a dataset whose wrist video has
+    another size is refused with the setting to change, not trained on misaligned masks."""
+    import dataclasses
+
+    from cloak_jax.train import get_config
+    from cloak_jax.train.loop import _loader_data
+
+    cfg = dataclasses.replace(get_config("debug_cloak"), dataset_dir=str(tiny), make_fixture=False)
+    with pytest.raises(ValueError, match=r"wrist_src_hw = \[\d+, \d+\]"):
+        _loader_data(cfg, cfg.model_config())

@@ -77,3 +77,32 @@ def test_train_cli_typo_names_the_closest_config():
         cli.main(["--config", "debug_overlpa"])
     with pytest.raises(SystemExit, match="usage"):
         cli.main(["--num-train-steps", "3"])
+
+
+def test_weight_decay_spares_biases_and_norm_scales():
+    """AdamW decays weight matrices and embeddings only, also in stacked layers (where every
+    per-layer bias and norm scale has a leading layer axis): one optimizer step on zero
+    gradients moves exactly the decayed parameters."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from cloak_jax.train import make_optimizer
+    from cloak_jax.train.step import decays
+
+    cfg = dataclasses.replace(get_config("debug_cloak"), weight_decay=0.1, warmup_steps=0)
+    params = nnx.state(cfg.model_config().create(jax.random.key(0)), nnx.Param)
+    params = jax.tree.map(lambda x: x + 1.0, params)  # nonzero everywhere (zero-init gates too)
+    tx = make_optimizer(cfg)
+    upd, _ = tx.update(jax.tree.map(jnp.zeros_like, params), tx.init(params), params)
+    moved = {jax.tree_util.keystr(p): bool(jnp.any(u != 0)) for p, u in jax.tree_util.tree_flatten_with_path(upd)[0]}
+    for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]:
+        name = jax.tree_util.keystr(path)
+        assert moved[name] == decays(path), name
+    names = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(params)[0] if decays(p)]
+    assert any("q_kernel" in n for n in names) and any("embedding" in n for n in names)
+    assert not any(n.endswith(("bias'].value", "scale'].value", "norm'].value")) for n in names)
+    assert any("ln0_scale" in jax.tree_util.keystr(p) and jnp.ndim(x) >= 2
+               for p, x in jax.tree_util.tree_flatten_with_path(params)[0])  # stacked: 2-D, still spared
