@@ -55,3 +55,14 @@ def check_batch(keys, n: int) -> None:
     shape = _shape(keys)
     if len(shape) == 0 or shape[0] != n:
         raise ValueError(f"need one PRNG key per example: {n} examples, keys of shape {shape}")
+
+
+def check_pad_rows(pad_rows, h: int, *, keep_image_rows: bool) -> tuple[int, int]:
+    """(top, bottom) letterbox padding rows of an H-row frame: two ints >= 0 summing to <= H
+    (< H when `keep_image_rows`: something must be left to work on). Returns them."""
+    top, bottom = pad_rows
+    limit_ok = top + bottom < h if keep_image_rows else top + bottom <= h
+    if not (isinstance(top, int) and isinstance(bottom, int) and top >= 0 and bottom >= 0 and limit_ok):
+        raise ValueError(f"pad_rows must be two ints >= 0 summing to {'<' if keep_image_rows else '<='} H = {h}, "
+                         f"got {pad_rows!r}")
+    return top, bottom

@@ -218,9 +218,7 @@ def augment_batch(
     checks.check_batch(keys, images.shape[0])
     checks.check_config(config)
     h = images.shape[1]
-    top, bottom = pad_rows
-    if not (isinstance(top, int) and isinstance(bottom, int) and top >= 0 and bottom >= 0 and top + bottom < h):
-        raise ValueError(f"pad_rows must be two ints >= 0 leaving image rows of the H = {h} frame, got {pad_rows!r}")
+    top, bottom = checks.check_pad_rows(pad_rows, h, keep_image_rows=True)
     rows = slice(top, h - bottom)
     img_b, mask_b = jax.vmap(lambda k, i, m: augment(k, i, m, config))(keys, images[:, rows], masks[:, rows])
     if (top, bottom) == (0, 0):

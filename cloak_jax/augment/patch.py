@@ -64,9 +64,7 @@ def patch_mask(
         raise ValueError(f"patch_size must be a positive int, got {patch_size!r}")
     if h % patch_size or w % patch_size:
         raise ValueError(f"patch_size {patch_size} must divide the mask's H x W = {h} x {w}")
-    top, bottom = pad_rows
-    if not (isinstance(top, int) and isinstance(bottom, int) and top >= 0 and bottom >= 0 and top + bottom <= h):
-        raise ValueError(f"pad_rows must be two ints >= 0 summing to <= H = {h}, got {pad_rows!r}")
+    top, bottom = checks.check_pad_rows(pad_rows, h, keep_image_rows=False)
     if pad_policy not in ("exclude", "masked"):
         raise ValueError(f"pad_policy must be 'exclude' (padding left out of the vote) or 'masked', got {pad_policy!r}")
 

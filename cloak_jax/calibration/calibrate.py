@@ -562,12 +562,11 @@ def flag_outliers(results: list[CalibrationResult], T_ref, fraction: float = 0.0
     T = np.stack([results[i].T_ee_cam for i in ok])
     ref = T_ref[ok] if T_ref.ndim == 3 else np.broadcast_to(T_ref, T.shape)
     flagged = np.zeros(len(ok), bool)
-    for name, d in zip(("translation", "rotation"), pose_errors(T, ref)):
-        threshold = float(np.sort(d)[::-1][k])  # the (k + 1)-th furthest: kept
+    for name, unit, d in zip(("translation", "rotation"), ("m", "deg"), pose_errors(T, ref)):
+        threshold = float(np.sort(d)[-1 - k])  # the (k + 1)-th furthest: kept
         over = d > threshold
         flagged |= over
-        counts[f"outliers_{name}"] = int(over.sum())
-        counts["translation_threshold_m" if name == "translation" else "rotation_threshold_deg"] = threshold
+        counts[f"outliers_{name}"], counts[f"{name}_threshold_{unit}"] = int(over.sum()), threshold
     for i, f in zip(ok, flagged):
         results[i].outlier = bool(f)
     counts["outliers"] = int(flagged.sum())
