@@ -24,20 +24,19 @@ import numpy as np
 from jaxtyping import Array, Bool
 
 from cloak_jax.augment import checks
+from cloak_jax.letterbox import letterbox_geometry
 
 
 def letterbox_pad_rows(src_hw: tuple[int, int], dst_hw: tuple[int, int] = (224, 224)) -> tuple[int, int]:
-    """(top, bottom) padding rows of openpi's `resize_with_pad` from `src_hw` to `dst_hw`.
+    """(top, bottom) padding rows of openpi's `resize_with_pad` from `src_hw` to `dst_hw`
+    (`cloak_jax.letterbox.letterbox_geometry`).
 
     DROID wrist 180 x 320 -> 224 x 224: (49, 49). Only wide images (padding rows) are supported.
     """
-    (src_h, src_w), (dst_h, dst_w) = src_hw, dst_hw
-    ratio = max(src_w / dst_w, src_h / dst_h)
-    resized_h, resized_w = int(src_h / ratio), int(src_w / ratio)
-    if resized_w != dst_w:
+    g = letterbox_geometry(*src_hw, *dst_hw)
+    if g.resized_hw[1] != dst_hw[1]:
         raise ValueError(f"{src_hw} -> {dst_hw} pads columns, not rows; only padding rows is supported")
-    top, remainder = divmod(dst_h - resized_h, 2)
-    return top, top + remainder
+    return g.pad_top, dst_hw[0] - g.pad_top - g.resized_hw[0]
 
 
 def patch_mask(

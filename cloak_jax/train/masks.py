@@ -66,10 +66,7 @@ class MaskPipeline:
         geo = letterbox_geometry(*src_hw, self.size, self.size)
         (rh, rw), top, left = geo.resized_hw, geo.pad_top, geo.pad_left
         self.band_rows, self.band_cols = slice(top, top + rh), slice(left, left + rw)  # the image band
-        self.pad_rows = (top, self.size - top - rh)
-        if left or rw != self.size:
-            raise ValueError(f"wrist_src_hw {src_hw} letterboxes to {self.size} x {self.size} with padding columns; "
-                             f"only wide frames (padding rows, like DROID's 180 x 320) are supported")
+        self.pad_rows = augment.letterbox_pad_rows(src_hw, (self.size, self.size))  # wide frames only
         if self.variant == "nomask":
             return
         self.embodiment = robots.load(config.source_embodiment)
