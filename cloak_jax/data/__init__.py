@@ -31,11 +31,20 @@ from cloak_jax.data.normalization import (
     stats_to_json,
     unnormalize,
 )
-from cloak_jax.data.pipeline import BATCH_KEYS, DataConfig, Loader, make_loader, open_episodes, write_norm_stats
+from cloak_jax.data.pipeline import (
+    BATCH_KEYS,
+    DataConfig,
+    Loader,
+    ensure_norm_stats,
+    make_loader,
+    open_episodes,
+    write_norm_stats,
+)
 
 __all__ = [
     "ACTION_HORIZON", "BATCH_KEYS", "CalibrationRow", "DataConfig", "Episodes", "Layout", "LeRobotWriter", "Loader",
-    "Report", "Stats", "VideoReader", "batch_sheet", "compute_norm_stats", "load_norm_stats", "make_loader",
+    "Report", "Stats", "VideoReader", "batch_sheet", "compute_norm_stats", "ensure_norm_stats", "load_norm_stats",
+    "make_loader",
     "normalize", "open_episodes", "read_calibration_table", "read_meta", "save_norm_stats", "split_episodes",
     "stats_from_json", "stats_to_json", "unnormalize", "write_norm_stats",
 ]

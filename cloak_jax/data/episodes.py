@@ -233,6 +233,15 @@ class Episodes:
             raise ValueError(f"split must be 'train' or 'val', got {split!r}")
         return self._splits[split]
 
+    def split_digest(self, split: str) -> str:
+        """A 16-hex-digit fingerprint of a split: which episodes it keeps and their lengths
+        (it changes with the validation split, the calibration table's kept episodes and the
+        dataset's episode list; not with edits that keep every episode's length)."""
+        eps = self.episodes(split)
+        lens = np.asarray([self._ep[int(e)]["length"] for e in eps], np.int64)
+        h = hashlib.sha256(np.asarray(eps, np.int64).tobytes() + b"|" + lens.tobytes())
+        return h.hexdigest()[:16]
+
     def num_frames(self, split: str) -> int:
         self.episodes(split)
         return len(self._rows[split][0])

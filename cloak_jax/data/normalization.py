@@ -76,11 +76,25 @@ def stats_from_json(raw: dict, where: str = "norm stats") -> NormStats:
     return out
 
 
-def save_norm_stats(stats: NormStats, path: Path) -> Path:
+def save_norm_stats(stats: NormStats, path: Path, source: dict | None = None) -> Path:
+    """Write openpi's norm_stats.json; `source` (JSON-able, e.g. the split's digest) is stored
+    under the extra key "source", which openpi's reader ignores."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(stats_to_json(stats), indent=2))
+    raw = stats_to_json(stats)
+    if source is not None:
+        raw["source"] = source
+    path.write_text(json.dumps(raw, indent=2))
     return path
+
+
+def norm_stats_source(path: Path) -> dict | None:
+    """The "source" record `save_norm_stats` stored in the file (None: none, e.g. openpi's own file)."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    src = json.loads(path.read_text()).get("source")
+    return src if isinstance(src, dict) else None
 
 
 def load_norm_stats(path: Path) -> NormStats:

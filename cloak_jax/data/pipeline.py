@@ -170,10 +170,49 @@ def open_episodes(config: DataConfig) -> Episodes:
 
 def write_norm_stats(config: DataConfig, episodes: Episodes | None = None) -> Path:
     """Compute q01/q99 (and mean/std) of state and actions over the train split and save them
-    at `norm_stats_path(config)` (openpi's norm_stats.json format)."""
+    at `norm_stats_path(config)` (openpi's norm_stats.json format), with the split they came
+    from under "source" (`Episodes.split_digest("train")`, counts, val_fraction, split_seed)."""
     episodes = episodes or open_episodes(config)
     state, actions = episodes.frames_of("train")
-    return nrm.save_norm_stats(nrm.compute_norm_stats(state, actions), norm_stats_path(config))
+    source = {"split": "train", "digest": episodes.split_digest("train"),
+              "episodes": int(len(episodes.episodes("train"))), "frames": int(len(state)),
+              "val_fraction": config.val_fraction, "split_seed": config.split_seed,
+              "calibration_table": None if config.calibration_table is None else str(config.calibration_table)}
+    return nrm.save_norm_stats(nrm.compute_norm_stats(state, actions), norm_stats_path(config), source)
+
+
+def stale_norm_stats(config: DataConfig, episodes: Episodes) -> str | None:
+    """Why the statistics at the default path do not belong to this config's train split
+    (None: they do, or they are missing, or `config.norm_stats` names a file explicitly — an
+    explicit file, e.g. openpi's DROID statistics, is used as given)."""
+    path = norm_stats_path(config)
+    if config.norm_stats or not path.is_file():
+        return None
+    src = nrm.norm_stats_source(path)
+    digest = episodes.split_digest("train")
+    if src is None or src.get("digest") != digest:
+        had = ("no split record" if src is None else
+               f"train split {src.get('digest')} ({src.get('episodes')} episodes, val_fraction "
+               f"{src.get('val_fraction')}, split_seed {src.get('split_seed')}, calibration table "
+               f"{src.get('calibration_table')})")
+        return (f"{path} holds statistics of {had}, but this config's train split is {digest} "
+                f"({len(episodes.episodes('train'))} episodes, val_fraction {config.val_fraction}, "
+                f"split_seed {config.split_seed}, calibration table {config.calibration_table})")
+    return None
+
+
+def ensure_norm_stats(config: DataConfig, episodes: Episodes | None = None) -> str | None:
+    """Write the default-path statistics when missing or stale (`stale_norm_stats`); an explicit
+    `config.norm_stats` is never rewritten. Returns what was done (None: nothing)."""
+    if config.norm_stats:
+        return None
+    episodes = episodes or open_episodes(config)
+    path = norm_stats_path(config)
+    why = "missing" if not path.is_file() else stale_norm_stats(config, episodes)
+    if why is None:
+        return None
+    write_norm_stats(config, episodes)
+    return f"recomputed {path} over the train split ({why})"
 
 
 @dataclasses.dataclass
@@ -237,6 +276,10 @@ def make_loader(config: DataConfig, split: str = "train", *, shuffle: bool | Non
         raise ValueError(f"split {split!r} has {n} frames, fewer than batch_size {config.batch_size} "
                          f"({episodes.report.summary()}); lower batch_size or add episodes")
     stats = nrm.load_norm_stats(norm_stats_path(config))
+    stale = stale_norm_stats(config, episodes)
+    if stale:
+        raise ValueError(f"{stale}; recompute them with cloak_jax.data.write_norm_stats(config) (the trainer "
+                         f"does so itself), or name a file on purpose with DataConfig(norm_stats=...)")
     shuffle = (split == "train") if shuffle is None else shuffle
     num_epochs = (None if split == "train" else 1) if num_epochs is None else num_epochs
     shard = grain.sharding.ShardOptions(shard_index=shard_index, shard_count=shard_count, drop_remainder=True)

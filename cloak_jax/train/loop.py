@@ -85,8 +85,9 @@ def _loader_data(config: TrainConfig, model_config) -> Data:
         raise ValueError(f"{root}: the wrist video {episodes.layout.wrist!r} is {hw[0]} x {hw[1]} but the config's "
                          f"wrist_src_hw is {tuple(config.wrist_src_hw)}: the rendered masks would not line up; "
                          f"set wrist_src_hw = {list(hw)} (and the intrinsics for that size)")
-    if not cdata.normalization.default_path(root).is_file() and dc.norm_stats is None:
-        cdata.write_norm_stats(dc, episodes)
+    done = cdata.pipeline.ensure_norm_stats(dc, episodes)
+    if done:
+        print(done, flush=True)
     train = iter(cdata.make_loader(dc, "train", episodes=episodes))
     val: list[dict] = []
     if config.num_val_batches and episodes.num_frames("val") >= config.batch_size:

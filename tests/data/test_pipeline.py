@@ -11,6 +11,7 @@ import pytest
 from cloak_jax.data import (
     BATCH_KEYS,
     DataConfig,
+    ensure_norm_stats,
     load_norm_stats,
     make_loader,
     normalize,
@@ -216,3 +217,23 @@ def test_training_refuses_a_wrist_video_of_another_size(tiny):
     cfg = dataclasses.replace(get_config("debug_cloak"), dataset_dir=str(tiny), make_fixture=False)
     with pytest.raises(ValueError, match=r"wrist_src_hw = \[\d+, \d+\]"):
         _loader_data(cfg, cfg.model_config())
+
+
+def test_norm_stats_of_another_split_are_refused_then_recomputed(config, tmp_path):
+    """Statistics written for one split are not used for another (the file records its split)."""
+    other = dataclasses.replace(config, val_fraction=0.5)
+    with pytest.raises(ValueError, match="train split .* but this config's train split"):
+        make_loader(other)
+    done = ensure_norm_stats(other)
+    assert done and "recomputed" in done and ensure_norm_stats(other) is None  # now current
+    loader = make_loader(other)
+    rows = np.concatenate([state_of(int(e), loader.episodes.episode(int(e))["length"])
+                           for e in loader.episodes.episodes("train")])
+    np.testing.assert_allclose(loader.norm_stats["state"].q99, np.percentile(rows, 99, axis=0), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="recompute them"):  # and the first split's loader now refuses
+        make_loader(config)
+    # a file named explicitly (e.g. openpi's DROID statistics, no split record) is used as given
+    explicit = tmp_path / "droid_norm_stats.json"
+    explicit.write_text(json.dumps(stats_to_json(loader.norm_stats)))
+    assert make_loader(dataclasses.replace(config, norm_stats=str(explicit))).norm_stats["state"].q99.shape == (8,)
+    assert ensure_norm_stats(dataclasses.replace(config, norm_stats=str(explicit))) is None
