@@ -238,9 +238,8 @@ class Episodes:
         (it changes with the validation split, the calibration table's kept episodes and the
         dataset's episode list; not with edits that keep every episode's length)."""
         eps = self.episodes(split)
-        lens = np.asarray([self._ep[int(e)]["length"] for e in eps], np.int64)
-        h = hashlib.sha256(np.asarray(eps, np.int64).tobytes() + b"|" + lens.tobytes())
-        return h.hexdigest()[:16]
+        lens = [self._ep[int(e)]["length"] for e in eps]
+        return hashlib.sha256(np.asarray([eps, lens], np.int64).tobytes()).hexdigest()[:16]
 
     def num_frames(self, split: str) -> int:
         self.episodes(split)

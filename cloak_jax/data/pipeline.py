@@ -107,10 +107,8 @@ class FrameSource(grain.sources.RandomAccessDataSource):
     def __repr__(self) -> str:
         # grain stores this in the iterator state and refuses to resume on a different one:
         # same split, seed and kept episodes (indices and lengths) -- not the folder's path.
-        eps = self.episodes.episodes(self.split)
-        lens = [self.episodes.episode(int(e))["length"] for e in eps]
-        digest = hashlib.sha256(np.asarray([eps, lens], np.int64).tobytes()).hexdigest()[:16]
-        return f"FrameSource(split={self.split!r}, seed={self.seed}, frames={self._n}, episodes={digest})"
+        return (f"FrameSource(split={self.split!r}, seed={self.seed}, frames={self._n}, "
+                f"episodes={self.episodes.split_digest(self.split)})")
 
     def __getitem__(self, i: int) -> dict:
         e, t = self.episodes.locate(self.split, int(i))

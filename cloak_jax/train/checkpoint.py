@@ -32,6 +32,10 @@ class CheckpointDirError(ValueError):
     """A checkpoint directory that this run must not use (another config, or not resuming)."""
 
 
+def _defaults_fingerprint() -> dict[str, Any]:
+    return TrainConfig().fingerprint()
+
+
 def prepare_dir(config: TrainConfig) -> Path:
     """Create/validate `config.checkpoint_dir` for this run; return it.
 
@@ -48,8 +52,13 @@ def prepare_dir(config: TrainConfig) -> Path:
     mine = {"config": config.name, "fingerprint": config.fingerprint(), "model": config.model}
     if run_file.exists():
         theirs = json.loads(run_file.read_text())
-        diff = sorted(k for k in set(mine["fingerprint"]) | set(theirs.get("fingerprint", {}))
-                      if mine["fingerprint"].get(k) != theirs.get("fingerprint", {}).get(k))
+        theirs.setdefault("fingerprint", {})
+        # a field added after that run was written: it ran with the field's default behaviour
+        for k, v in _defaults_fingerprint().items():
+            if k not in theirs["fingerprint"] and mine["fingerprint"].get(k) == v:
+                theirs["fingerprint"][k] = v
+        diff = sorted(k for k in set(mine["fingerprint"]) | set(theirs["fingerprint"])
+                      if mine["fingerprint"].get(k) != theirs["fingerprint"].get(k))
         if diff:
             detail = ", ".join(f"{k}: {theirs['fingerprint'].get(k)!r} -> {mine['fingerprint'].get(k)!r}"
                                for k in diff[:6])

@@ -47,6 +47,8 @@ class TrainConfig:
     remat: bool | None = None  # override the model's remat (rematerialize scanned layers in backward)
     max_token_len: int | None = None  # override the model's prompt token budget (must fit the data's prompts)
     init_weights: str | None = None  # openpi pi0.5 params dir (orbax) to start from; None: random init
+    tokenizer: str = "byte"  # prompt tokenizer: "byte" (offline, random-init models) or a SentencePiece
+    #   .model path; openpi's weights need PaliGemma's (gs://big_vision/paligemma_tokenizer.model)
     seed: int = 0  # root PRNG seed: init, per-step noise and augmentation keys
 
     # ---- data (cloak_jax.data; None = the built-in in-memory toy source, cloak_jax.train.source)
@@ -110,6 +112,11 @@ class TrainConfig:
             raise ValueError(f"ema_decay must be in (0, 1) or None, got {self.ema_decay}")
         if self.mask_dilate_px < 0:
             raise ValueError(f"mask_dilate_px must be >= 0, got {self.mask_dilate_px}")
+        if self.init_weights and self.tokenizer == "byte":
+            raise ValueError(f"init_weights = {self.init_weights!r} (openpi's pi0.5) reads prompts in PaliGemma's "
+                             f"SentencePiece vocabulary, but tokenizer = 'byte' would feed it byte ids (id 1 is "
+                             f"Gemma's <eos>, bytes land on its special tokens); set tokenizer = the path of "
+                             f"paligemma_tokenizer.model (gs://big_vision/paligemma_tokenizer.model)")
         if self.resume and self.overwrite:
             raise ValueError("--resume and --overwrite contradict each other: pick one")
 

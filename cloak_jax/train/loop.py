@@ -77,7 +77,13 @@ def _loader_data(config: TrainConfig, model_config) -> Data:
                                 "experiments/make_dataset.py, or set make_fixture = true for the small fixture")
     dc = cdata.DataConfig(root=str(root), calibration_table=config.calibration_table, batch_size=config.batch_size,
                           seed=config.seed, max_token_len=model_config.max_token_len, val_fraction=config.val_fraction,
-                          read_threads=config.data_read_threads, worker_count=config.data_workers)
+                          read_threads=config.data_read_threads, worker_count=config.data_workers,
+                          tokenizer=config.tokenizer)
+    vocab = cdata.pipeline.make_tokenizer(dc).text.vocab_size
+    if vocab > model_config.vocab_size:
+        raise ValueError(f"tokenizer {config.tokenizer!r} has {vocab} ids but model {config.model!r} embeds only "
+                         f"{model_config.vocab_size}: use the tokenizer the model was made for (pi05: PaliGemma's, "
+                         f"257,152; debug / tiny / small: 'byte')")
     episodes = cdata.open_episodes(dc)
     wrist = episodes.meta.info["features"][episodes.layout.wrist]
     hw = tuple(int(x) for x in wrist.get("shape", [])[:2])

@@ -61,7 +61,26 @@ def test_bad_values_are_named():
         TrainConfig(resume=True, overwrite=True)
     with pytest.raises(ValueError, match="compute_dtype"):
         TrainConfig(compute_dtype="fp16")
+    with pytest.raises(ValueError, match="paligemma_tokenizer.model"):  # openpi weights + byte ids
+        TrainConfig(model="pi05", init_weights="checkpoints/pi05_base/params")
+    for name in ("droid_cloak", "droid_noaug", "droid_overlap", "droid_nomask"):  # the paper's recipe sets it
+        assert get_config(name).tokenizer.endswith("paligemma_tokenizer.model"), name
     assert dataclasses.is_dataclass(TrainConfig)
+
+
+def test_a_run_written_before_a_field_existed_resumes_if_it_is_at_its_default(tmp_path):
+    import json
+
+    from cloak_jax.train.checkpoint import RUN_FILE, CheckpointDirError, prepare_dir
+
+    cfg = get_config("debug_cloak").replace(checkpoint_dir=str(tmp_path / "run"))
+    prepare_dir(cfg)
+    run = json.loads((tmp_path / "run" / RUN_FILE).read_text())
+    del run["fingerprint"]["tokenizer"]  # as an older version wrote it
+    (tmp_path / "run" / RUN_FILE).write_text(json.dumps(run))
+    prepare_dir(cfg)  # the byte tokenizer is what that run used: accepted
+    with pytest.raises(CheckpointDirError, match="tokenizer: 'byte' -> 'other.model'"):
+        prepare_dir(cfg.replace(tokenizer="other.model"))
 
 
 def test_train_cli_typo_names_the_closest_config():

@@ -113,6 +113,23 @@ def test_overlap_masks_contain_the_known_target(toy):
     assert (np.asarray(tr.mask) != (ref | targets)).any()
 
 
+def test_overlap_draws_each_known_target(toy):
+    """Several known targets (the paper's: each evaluated one): every sample gets M u T_i(g) of one
+    target i, and over a batch of keys every target is drawn."""
+    p = MaskPipeline(get_config("debug_overlap").replace(overlap_targets=("franka_umi", "yam")))
+    b = take(toy, [2] * 16)
+    g = b["qpos_src"][:, 7]
+    ref = reference_masks(b, get_config("debug_overlap").mask_dilate_px)
+    per = np.stack([np.stack([np.asarray(augment.target_mask(jnp.asarray(p.target_sdfs[i]), gg)) for gg in g])
+                    for i in range(2)])  # [target, b, h, w]
+    assert (per[0] != per[1]).any()  # the two targets' masks differ
+    ev = jax.jit(lambda k, w, m, gg: p.from_source(k, w, m, gg, train=False))(jax.random.key(1), b["wrist"], ref, g)
+    got = np.asarray(ev.mask)
+    which = [[np.array_equal(got[j], ref[j] | per[i, j]) for i in range(2)] for j in range(len(g))]
+    assert all(any(w) for w in which)  # each sample: the source and one target
+    assert {i for w in which for i in range(2) if w[i] and not w[1 - i]} == {0, 1}  # both drawn
+
+
 def test_patch_masks_reach_the_model_through_the_jitted_step(toy):
     """The step's loss equals the model's loss on the pipeline's masked batch, not the unmasked one."""
     cfg = get_config("debug_cloak")
