@@ -7,6 +7,7 @@
 `augment = apply . sample_params`; `AugmentConfig` holds the paper's ranges (supplement,
 Algorithm 2). The Overlap baseline's masks are in `overlap`. Conventions (pixel centers,
 boundary, scale with image size, letterbox padding) are in the submodules' docstrings.
+`image` holds openpi's training-time image augmentation (crop, rotation, colour jitter).
 """
 
 from cloak_jax.augment.config import AugmentConfig as AugmentConfig
@@ -15,6 +16,8 @@ from cloak_jax.augment.geometry import boundary as boundary
 from cloak_jax.augment.geometry import capsule_mask as capsule_mask
 from cloak_jax.augment.geometry import disk_mask as disk_mask
 from cloak_jax.augment.geometry import sample_pixels as sample_pixels
+from cloak_jax.augment.image import ImageAugmentConfig as ImageAugmentConfig
+from cloak_jax.augment.image import augment_images as augment_images
 from cloak_jax.augment.kernels import apply as apply
 from cloak_jax.augment.kernels import augment as augment
 from cloak_jax.augment.kernels import augment_batch as augment_batch

@@ -68,6 +68,8 @@ class TrainConfig:
     wrist_src_hw: tuple[int, int] = (180, 320)  # wrist frame size before letterboxing (DROID)
     mask_dilate_px: int = 2  # dilate the rendered mask (px of the 224 frame) to absorb calibration error
     augment: AugmentConfig = AugmentConfig()  # the paper's augmentation ranges
+    image_augment: bool = True  # openpi's image augmentation while training (cloak_jax.augment.image):
+    #   exterior crop 95 % + rotate +-5 deg, colour jitter on every camera (the wrist: jitter only)
     overlap_targets: tuple[str, ...] = ("franka_umi",)  # overlap only: KNOWN targets, one drawn per sample
     overlap_keyframes: int = 5  # overlap only: target masks rendered at g = 0 .. 1 (SDF-blended)
 

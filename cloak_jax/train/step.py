@@ -6,9 +6,10 @@ and jitted once with the state donated. The NNX model is split into (graphdef, p
 boundary and merged inside the step.
 
 PRNG streams: `root = PRNGKey(config.seed)` is split ONCE into (init, train, val). The train
-stream lives in `TrainState.rng`; step s uses `fold_in(train, s)`, split into (noise, mask):
-flow-matching noise/time, and one augmentation key per sample (`MaskPipeline`). So the keys of
-a step depend on the step number alone, which is what makes a resumed run exact.
+stream lives in `TrainState.rng`; step s uses `fold_in(train, s)`, split into (noise, mask,
+image): flow-matching noise/time, one mask-augmentation key per sample (`MaskPipeline`), and
+openpi's image augmentation (`augment.augment_images`, when `config.image_augment`). So the keys
+of a step depend on the step number alone, which is what makes a resumed run exact.
 
 Batch (numpy on host, per batch of b; `cloak_jax.data`'s contract, the fields the step reads):
 
@@ -31,6 +32,7 @@ import numpy as np
 import optax
 from flax import nnx, struct
 
+from cloak_jax.augment import augment_images
 from cloak_jax.model import Batch, ModelConfig, Observation
 from cloak_jax.train.config import TrainConfig
 from cloak_jax.train.masks import MaskPipeline, WristMasks
@@ -110,12 +112,16 @@ def abstract_state(config: TrainConfig, model_config: ModelConfig, tx) -> tuple[
     return graphdef, jax.eval_shape(build, params)
 
 
-def model_batch(model_config: ModelConfig, batch: dict, wm: WristMasks) -> Batch:
-    """The model's `Batch` from a data batch and its wrist masks (images -> float [-1, 1])."""
+def model_batch(model_config: ModelConfig, batch: dict, wm: WristMasks, image_key: jax.Array | None = None) -> Batch:
+    """The model's `Batch` from a data batch and its wrist masks (images -> float [-1, 1]);
+    with `image_key`, openpi's image augmentation of the cameras (`augment.augment_images`:
+    the wrist gets colour jitter only, so it stays aligned with its patch mask)."""
     to_float = lambda x: x.astype(jnp.float32) / 127.5 - 1.0  # noqa: E731  uint8 -> [-1, 1]
     b = batch["tokens"].shape[0]
     n = model_config.vit.num_patches
     images = {"wrist": to_float(wm.wrist), "exterior": to_float(batch["exterior"])}
+    if image_key is not None:
+        images = augment_images(image_key, {c: images[c] for c in model_config.cameras}, geometric=("exterior",))
     patch_masks = {"wrist": wm.patch_mask, "exterior": jnp.zeros((b, n), bool)}
     obs = Observation(images={c: images[c] for c in model_config.cameras},
                       patch_masks={c: patch_masks[c] for c in model_config.cameras},
@@ -144,7 +150,8 @@ def make_train_step(config: TrainConfig, model_config: ModelConfig, graphdef, tx
                     ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
     """The jitted `(state, batch) -> (state, metrics)`; state donated.
 
-    Inside: masks rendered + augmented (`pipeline(train=True)`), flow-matching loss and grads,
+    Inside: masks rendered + augmented (`pipeline(train=True)`), openpi's image augmentation
+    (`config.image_augment`; validation never augments), flow-matching loss and grads,
     clipped AdamW update, EMA. metrics: loss, grad_norm (before clipping), lr, mask_frac (share
     of masked wrist patches). Shardings (optional, `sharding.py`) pin the state's and batch's
     layouts; None lets jit follow its inputs.
@@ -153,9 +160,9 @@ def make_train_step(config: TrainConfig, model_config: ModelConfig, graphdef, tx
     schedule = lr_schedule(config)
 
     def step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
-        k_noise, k_mask = jax.random.split(jax.random.fold_in(state.rng, state.step))
+        k_noise, k_mask, k_image = jax.random.split(jax.random.fold_in(state.rng, state.step), 3)
         wm = pipeline(k_mask, batch["wrist"], batch["qpos_src"], batch["T_ee_cam"], train=True)
-        mb = model_batch(model_config, batch, wm)
+        mb = model_batch(model_config, batch, wm, k_image if config.image_augment else None)
         loss, grads = jax.value_and_grad(loss_fn)(state.params, k_noise, mb)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)

@@ -140,11 +140,15 @@ def test_patch_masks_reach_the_model_through_the_jitted_step(toy):
                          else x, state)  # break the zero-init gates: every path live
     b = take(toy, [0, 3, 8, 16])
     batch = {k: jnp.asarray(b[k]) for k in STEP_KEYS}
-    # the step's keys, as documented in cloak_jax.train.step: fold_in(train key, step) -> (noise, mask)
-    k_noise, k_mask = jax.random.split(jax.random.fold_in(state.rng, state.step))
+    # the step's keys, as documented in cloak_jax.train.step: fold_in(train key, step) -> (noise, mask, image)
+    k_noise, k_mask, k_image = jax.random.split(jax.random.fold_in(state.rng, state.step), 3)
     wm = full_pipeline()(k_mask, batch["wrist"], batch["qpos_src"], batch["T_ee_cam"])[0]
     assert np.asarray(wm.patch_mask).any()
-    mb = model_batch(mcfg, batch, wm)
+    assert cfg.image_augment
+    mb = model_batch(mcfg, batch, wm, k_image)  # with openpi's image augmentation
+    plain = model_batch(mcfg, batch, wm)
+    for c in ("wrist", "exterior"):
+        assert not np.allclose(np.asarray(mb.observation.images[c]), np.asarray(plain.observation.images[c]))
     unmasked = Batch(observation=mb.observation.replace(
         patch_masks={c: jnp.zeros_like(m) for c, m in mb.observation.patch_masks.items()}), actions=mb.actions)
     from flax import nnx
