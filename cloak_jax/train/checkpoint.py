@@ -32,8 +32,9 @@ class CheckpointDirError(ValueError):
     """A checkpoint directory that this run must not use (another config, or not resuming)."""
 
 
-def _defaults_fingerprint() -> dict[str, Any]:
-    return TrainConfig().fingerprint()
+# Fields added to TrainConfig after runs were written, with the value those runs implicitly had
+# (a run.json without the field ran so; resuming it needs the same value, not the new default).
+ADDED_FIELDS: dict[str, Any] = {"tokenizer": "byte", "image_augment": False}
 
 
 def prepare_dir(config: TrainConfig) -> Path:
@@ -53,10 +54,8 @@ def prepare_dir(config: TrainConfig) -> Path:
     if run_file.exists():
         theirs = json.loads(run_file.read_text())
         theirs.setdefault("fingerprint", {})
-        # a field added after that run was written: it ran with the field's default behaviour
-        for k, v in _defaults_fingerprint().items():
-            if k not in theirs["fingerprint"] and mine["fingerprint"].get(k) == v:
-                theirs["fingerprint"][k] = v
+        for k, v in ADDED_FIELDS.items():  # a field added after that run was written
+            theirs["fingerprint"].setdefault(k, v)
         diff = sorted(k for k in set(mine["fingerprint"]) | set(theirs["fingerprint"])
                       if mine["fingerprint"].get(k) != theirs["fingerprint"].get(k))
         if diff:

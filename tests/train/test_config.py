@@ -68,7 +68,7 @@ def test_bad_values_are_named():
     assert dataclasses.is_dataclass(TrainConfig)
 
 
-def test_a_run_written_before_a_field_existed_resumes_if_it_is_at_its_default(tmp_path):
+def test_a_run_written_before_a_field_existed_resumes_with_that_runs_value(tmp_path):
     import json
 
     from cloak_jax.train.checkpoint import RUN_FILE, CheckpointDirError, prepare_dir
@@ -76,11 +76,15 @@ def test_a_run_written_before_a_field_existed_resumes_if_it_is_at_its_default(tm
     cfg = get_config("debug_cloak").replace(checkpoint_dir=str(tmp_path / "run"))
     prepare_dir(cfg)
     run = json.loads((tmp_path / "run" / RUN_FILE).read_text())
-    del run["fingerprint"]["tokenizer"]  # as an older version wrote it
+    for k in ("tokenizer", "image_augment"):
+        del run["fingerprint"][k]  # as an older version wrote it
     (tmp_path / "run" / RUN_FILE).write_text(json.dumps(run))
-    prepare_dir(cfg)  # the byte tokenizer is what that run used: accepted
+    # that run used byte ids and no image augmentation: resuming it needs the same
+    with pytest.raises(CheckpointDirError, match="image_augment: False -> True"):
+        prepare_dir(cfg)
+    prepare_dir(cfg.replace(image_augment=False))
     with pytest.raises(CheckpointDirError, match="tokenizer: 'byte' -> 'other.model'"):
-        prepare_dir(cfg.replace(tokenizer="other.model"))
+        prepare_dir(cfg.replace(image_augment=False, tokenizer="other.model"))
 
 
 def test_train_cli_typo_names_the_closest_config():
