@@ -214,13 +214,21 @@ def check_batch(batch: dict, model_config: ModelConfig, batch_size: int) -> dict
     if missing:
         raise ValueError(f"batch lacks {missing}; a training batch needs {STEP_KEYS} (cloak_jax.data contract)")
     px = model_config.vit.image_size
-    expect = {"wrist": ((batch_size, px, px, 3), np.uint8), "exterior": ((batch_size, px, px, 3), np.uint8),
-              "T_ee_cam": ((batch_size, 4, 4), None)}
-    for k, (shape, dtype) in expect.items():
-        a = batch[k]
-        if tuple(a.shape) != shape or (dtype is not None and a.dtype != dtype):
-            raise ValueError(f"batch[{k!r}] is {a.dtype}{list(a.shape)}, expected {np.dtype(dtype or np.float32)}"
-                             f"{list(shape)} (letterbox images to {px} x {px} uint8)")
+    b, l = batch_size, (batch["tokens"].shape[1] if np.ndim(batch["tokens"]) == 2 else -1)
+    expect = {"wrist": ((b, px, px, 3), "uint8", f"letterbox images to {px} x {px} uint8"),
+              "exterior": ((b, px, px, 3), "uint8", f"letterbox images to {px} x {px} uint8"),
+              "T_ee_cam": ((b, 4, 4), "floating", "the episode's wrist-camera pose"),
+              "qpos_src": ((b, None), "floating", "raw arm joints, then the gripper g"),
+              "tokens": ((b, l), "integer", "prompt token ids, [b, l]"),
+              "token_mask": ((b, l), "bool", "True on real prompt tokens, same shape as tokens")}
+    for k, (shape, kind, what) in expect.items():
+        a = batch[k] if hasattr(batch[k], "dtype") else np.asarray(batch[k])
+        ok_shape = len(a.shape) == len(shape) and all(s is None or s == d for s, d in zip(shape, a.shape))
+        ok_dtype = (a.dtype == np.bool_ if kind == "bool" else a.dtype == np.uint8 if kind == "uint8"
+                    else np.issubdtype(a.dtype, getattr(np, kind)))
+        if not (ok_shape and ok_dtype):
+            want = "x".join("n" if s is None else str(s) for s in shape)
+            raise ValueError(f"batch[{k!r}] is {a.dtype}{list(a.shape)}, expected {kind} [{want}] ({what})")
     if batch["tokens"].shape[1] > model_config.max_token_len:
         raise ValueError(f"tokens have length {batch['tokens'].shape[1]} > max_token_len "
                          f"{model_config.max_token_len} of model {model_config.name!r}")

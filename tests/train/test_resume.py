@@ -91,3 +91,11 @@ def test_bad_batches_are_named(toy):
         check_batch({k: v for k, v in b.items() if k != "T_ee_cam"}, mcfg, 4)
     with pytest.raises(ValueError, match="letterbox images to 224 x 224 uint8"):
         check_batch({**b, "wrist": b["wrist"].astype(np.float32)}, mcfg, 4)
+    with pytest.raises(ValueError, match=r"batch\['tokens'\] is float32.*expected integer"):
+        check_batch({**b, "tokens": b["tokens"].astype(np.float32)}, mcfg, 4)
+    with pytest.raises(ValueError, match=r"batch\['token_mask'\].*same shape as tokens"):
+        check_batch({**b, "token_mask": b["token_mask"][:, :-1]}, mcfg, 4)
+    with pytest.raises(ValueError, match=r"batch\['qpos_src'\] is int64\[4, 8\], expected floating \[4xn\]"):
+        check_batch({**b, "qpos_src": b["qpos_src"].astype(np.int64)}, mcfg, 4)
+    with pytest.raises(ValueError, match=r"batch\['T_ee_cam'\].*expected floating \[4x4x4\]"):
+        check_batch({**b, "T_ee_cam": b["T_ee_cam"][:, :3]}, mcfg, 4)
