@@ -511,7 +511,8 @@ def box_qp(
     Primal-dual active set (Hintermueller, Ito & Kunisch 2002), at most `n_pass` passes: solve
     the free DOFs with the others held at their bounds, then fix a free DOF that left the box and
     release a fixed one whose multiplier has the wrong sign; stop when the active set repeats
-    (then x is the exact KKT point). The first pass (nothing fixed) runs outside the loop: most
+    (then x is the exact KKT point). DOFs with lo = hi are held there throughout (releasing one
+    on a multiplier sign flip only spends passes). The first pass (nothing else fixed) runs outside the loop: most
     IK steps touch no limit and stop there; under vmap the loop runs until every problem of the
     batch is done. A final clip keeps x in the box even if the budget ran out.
     """
@@ -525,11 +526,13 @@ def box_qp(
         rhs = jnp.where(fixed, x_fix, -(c + jnp.sum(H * x_fix[..., None, :], -1)))
         return jnp.where(fixed, x_fix, _gj_solve(Hm, rhs))
 
+    pinned = lo >= hi  # an equality box (lo = hi): fixed from the start, never released
+
     def update(at_lo, at_hi, x):
         g = jnp.sum(H * x[..., None, :], -1) + c  # multiplier: g >= 0 at a lower bound, -g >= 0 at an upper
         free = ~(at_lo | at_hi)
-        new_lo = (free & (x < lo)) | (at_lo & (g > 0.0))
-        new_hi = (free & (x > hi)) | (at_hi & (g < 0.0))
+        new_lo = pinned | (free & (x < lo)) | (at_lo & (g > 0.0))
+        new_hi = ~pinned & ((free & (x > hi)) | (at_hi & (g < 0.0)))
         changed = jnp.any(new_lo != at_lo) | jnp.any(new_hi != at_hi)
         return new_lo, new_hi, changed
 
@@ -540,8 +543,8 @@ def box_qp(
         return at_lo, at_hi, x, changed, i + 1
 
     none = jnp.zeros(c.shape, dtype=bool)
-    x = _gj_solve(H, -c)
-    at_lo, at_hi, changed = update(none, none, x)
+    x = solve_with(pinned, none)  # = _gj_solve(H, -c) when nothing is pinned
+    at_lo, at_hi, changed = update(pinned, none, x)
     state = (at_lo, at_hi, x, changed, jnp.array(1))
     _, _, x, _, _ = jax.lax.while_loop(lambda s: s[3] & (s[4] < n_pass), body, state)
     return jnp.clip(x, lo, hi)

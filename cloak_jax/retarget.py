@@ -61,7 +61,8 @@ from jaxtyping import Array, Float
 from cloak_jax import ik
 from cloak_jax.robots import Embodiment
 
-__all__ = ["Weights", "SRC2TRG", "TRG2SRC", "src2trg", "trg2src", "tip_residuals", "TipResiduals", "plan"]
+__all__ = ["Weights", "SRC2TRG", "TRG2SRC", "src2trg", "trg2src", "tip_residuals", "TipResiduals", "plan",
+           "mount_at_home"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,14 +230,25 @@ def tip_targets(pl: Plan, fa: ik.Frames, g_a, g_b) -> tuple[Float[Array, "3 3"],
     return fa.pos, rot
 
 
-def _solve_one(ma, mb, pl: Plan, q_a, q_b0, g_b, n_iters: int, wrist: str, fingers: str, q_wrist=None):
+def in_base(fr: ik.Frames, T_a_b: Float[Array, "4 4"]) -> ik.Frames:
+    """a's frames (a's base coordinates) in b's base coordinates, b's base sitting at T_a_b in a's
+    (positions and rotations; the Jacobians are left as they are: only b's own are used)."""
+    R, t = T_a_b[:3, :3], T_a_b[:3, 3]
+    return fr._replace(pos=(fr.pos - t) @ R, rot=jnp.einsum("ji,kjl->kil", R, fr.rot))
+
+
+def _solve_one(ma, mb, pl: Plan, q_a, q_b0, g_b, n_iters: int, wrist: str, fingers: str, q_wrist=None, T_a_b=None):
     """IK of b's tips onto a's tips at q_a, from q_b0 (also the posture target); b's qpos.
+    T_a_b: b's base pose in a's base frame (None: the same base).
 
     fingers="set": b's finger DOFs are pinned at q_b0's values (their limits collapse to that
     value, so the exact box step never moves them) and only the arm solves. wrist="initial":
     the wrist regularizer keeps b's flange orientation at q_wrist (default q_b0).
     """
-    pos, rot = tip_targets(pl, ik.frames(ma, pl.a.kin, q_a), g_of_q(pl.a, q_a), g_b)
+    fa = ik.frames(ma, pl.a.kin, q_a)
+    if T_a_b is not None:
+        fa = in_base(fa, T_a_b)
+    pos, rot = tip_targets(pl, fa, g_of_q(pl.a, q_a), g_b)
     if wrist == "initial":  # the wrist regularizer keeps b's initial wrist orientation instead
         rot = rot.at[2].set(ik.frames(mb, pl.b.kin, q_b0 if q_wrist is None else q_wrist).rot[2])
     kn = pl.b.kin
@@ -257,7 +269,7 @@ def _set_gripper(emb: Embodiment, q, g):
 
 
 @functools.partial(jax.jit, static_argnames=("src", "trg", "n_iters", "grip", "chain", "wrist", "fingers"))
-def _src2trg_core(ms, mt, pl: Plan, q_src_chunk, q_trg_now, *, src, trg, n_iters, grip, chain, wrist, fingers):
+def _src2trg_core(ms, mt, pl: Plan, q_src_chunk, q_trg_now, T_st, *, src, trg, n_iters, grip, chain, wrist, fingers):
     """[H, nq_s], [nq_t] -> [H, nq_t] for one chunk."""
     g_hat = jax.vmap(lambda q: g_of_q(pl.a, q))(q_src_chunk)  # (H,)
     g_trg = g_of_width(pl.b, width_of_g(pl.a, g_hat)) if grip == "width" else g_hat
@@ -266,7 +278,7 @@ def _src2trg_core(ms, mt, pl: Plan, q_src_chunk, q_trg_now, *, src, trg, n_iters
         if fingers == "set":
             q_b0 = _set_gripper(trg, q_b0, g)
         # wrist="initial": the chunk's initial wrist (q_trg_now), also when chained
-        return _set_gripper(trg, _solve_one(ms, mt, pl, q_a, q_b0, g, n_iters, wrist, fingers, q_trg_now), g)
+        return _set_gripper(trg, _solve_one(ms, mt, pl, q_a, q_b0, g, n_iters, wrist, fingers, q_trg_now, T_st), g)
 
     if chain:  # each step warm-starts from the previous step's solution
 
@@ -279,7 +291,7 @@ def _src2trg_core(ms, mt, pl: Plan, q_src_chunk, q_trg_now, *, src, trg, n_iters
 
 
 @functools.partial(jax.jit, static_argnames=("src", "trg", "n_iters", "grip", "wrist", "fingers"))
-def _trg2src_core(mt, ms, pl: Plan, q_trg, q_src_prev, *, src, trg, n_iters, grip, wrist, fingers):
+def _trg2src_core(mt, ms, pl: Plan, q_trg, q_src_prev, T_ts, *, src, trg, n_iters, grip, wrist, fingers):
     """[nq_t], [nq_s] -> [nq_s]; here plan a = target (tips measured), b = source (solved)."""
     if grip == "width":  # the measured distance between the target's tips (FK), not a g read off its joints
         tips = ik.frames(mt, pl.a.kin, q_trg).pos
@@ -287,7 +299,7 @@ def _trg2src_core(mt, ms, pl: Plan, q_trg, q_src_prev, *, src, trg, n_iters, gri
     else:
         g_src = g_of_q(pl.a, q_trg)
     q0 = _set_gripper(src, q_src_prev, g_src)  # gripper at its analytic opening from the start
-    return _set_gripper(src, _solve_one(mt, ms, pl, q_trg, q0, g_src, n_iters, wrist, fingers), g_src)
+    return _set_gripper(src, _solve_one(mt, ms, pl, q_trg, q0, g_src, n_iters, wrist, fingers, None, T_ts), g_src)
 
 
 # ----------------------------------------------------------------------------- host wrappers
@@ -307,6 +319,51 @@ def _check(emb: Embodiment, q, what: str, lead: str) -> np.ndarray:
     if not np.all(np.isfinite(q)):
         raise ValueError(f"{what}: contains NaN or inf at indices {np.argwhere(~np.isfinite(q))[:3].tolist()}; pass finite joint values")
     return q
+
+
+def _check_T(T, what: str) -> np.ndarray:
+    """A rigid 4x4 base pose (None: identity)."""
+    if T is None:
+        return np.eye(4)
+    T = np.asarray(T, np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"{what}: expected a finite 4x4 pose (the target's base in the source's base frame), "
+                         f"got shape {T.shape}")
+    R = T[:3, :3]
+    if not (np.allclose(R.T @ R, np.eye(3), atol=1e-5) and np.linalg.det(R) > 0 and np.allclose(T[3], [0, 0, 0, 1])):
+        raise ValueError(f"{what}: not a rigid transform (rotation block not orthonormal with det +1, or last row "
+                         f"not [0, 0, 0, 1])")
+    return T
+
+
+def _grasp_pose(emb: Embodiment, q) -> tuple[np.ndarray, np.ndarray]:
+    """(R, p) of emb's grasp frame (`Side`) at qpos q, in its base frame (host, MuJoCo)."""
+    s = side(emb)
+    m, d = emb.mj_model, mujoco.MjData(emb.mj_model)
+    d.qpos[:] = np.asarray(q, np.float64)
+    mujoco.mj_kinematics(m, d)
+    g = float(np.clip(np.sum((d.qpos - s.g_a) * s.g_b) / np.sum(s.g_b**2), 0.0, 1.0))
+    ee = m.body(emb.ee_body).id
+    C = s.C_ee_grasp[int(round(g * (len(s.g_grid) - 1)))]
+    p = 0.5 * (d.site_xpos[m.site(emb.tip_sites[0]).id] + d.site_xpos[m.site(emb.tip_sites[1]).id])
+    return d.xmat[ee].reshape(3, 3) @ C, p
+
+
+def mount_at_home(source: Embodiment, target: Embodiment, q_src=None, q_trg=None) -> np.ndarray:
+    """T_src_trg [4, 4] that places the target's base (upright, turned about the vertical only)
+    so that its grasp frame at q_trg coincides with the source's at q_src (default: both arms at
+    home, grippers open): the target's workspace centred where the source's data was recorded.
+    The yaw is the best fit of the two grasp orientations about z; the tip midpoints coincide."""
+    _common(source, target)
+    q_src = source.qpos(source.arm_home(), 0.0) if q_src is None else _check(source, q_src, "mount_at_home q_src", "[")
+    q_trg = target.qpos(target.arm_home(), 0.0) if q_trg is None else _check(target, q_trg, "mount_at_home q_trg", "[")
+    (Ra, pa), (Rb, pb) = _grasp_pose(source, q_src), _grasp_pose(target, q_trg)
+    M = Ra @ Rb.T
+    yaw = np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1])
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = pa - T[:3, :3] @ pb
+    return T
 
 
 def _options(grip: str, wrist: str, fingers: str) -> None:
@@ -336,13 +393,16 @@ def src2trg(
     chain: bool = True,
     wrist: str = "matched",
     fingers: str = "set",
+    T_src_trg: Float[Array, "4 4"] | None = None,
 ) -> Float[Array, "*b H nq_t"]:
     """Retarget a chunk of source actions (full qpos) onto the target, from its current qpos.
 
     Options (module docstring): grip "width" | "g", chain, wrist "matched" | "initial",
     fingers "set" | "free"; `weights.n_iters` LM iterations per step. Leading batch `*b` of
     chunks is vmapped. Joint limits hold on every returned qpos; unreachable tips give the
-    best-effort solution (see `tip_residuals`), never NaN.
+    best-effort solution (see `tip_residuals`), never NaN. T_src_trg: the target's base pose in
+    the source's base frame (None: the same base, right for end-effectors on the source's arm;
+    another arm needs its mounting, e.g. `mount_at_home`).
     """
     _common(source, target)
     _options(grip, wrist, fingers)
@@ -359,7 +419,8 @@ def src2trg(
         _src2trg_core, src=source, trg=target, n_iters=weights.n_iters, grip=grip, chain=bool(chain), wrist=wrist, fingers=fingers
     )
     ms, mt = source.mjx_model, target.mjx_model  # built (cached) outside any trace
-    f = jax.vmap(lambda a, b: core(ms, mt, pl, a, b))
+    T = jnp.asarray(_check_T(T_src_trg, "src2trg T_src_trg"), dt)
+    f = jax.vmap(lambda a, b: core(ms, mt, pl, a, b, T))
     out = f(jnp.asarray(qs.reshape((-1, H, source.nq)), dt), jnp.asarray(qt.reshape((-1, target.nq)), dt))
     return out.reshape(batch + (H, target.nq))
 
@@ -374,8 +435,10 @@ def trg2src(
     grip: str = "width",
     wrist: str = "matched",
     fingers: str = "set",
+    T_src_trg: Float[Array, "4 4"] | None = None,
 ) -> Float[Array, "*b nq_s"]:
-    """The source qpos whose tips sit at the target's tips (the policy's state input)."""
+    """The source qpos whose tips sit at the target's tips (the policy's state input).
+    T_src_trg: the target's base pose in the source's base frame, as for `src2trg`."""
     _common(source, target)
     _options(grip, wrist, fingers)
     qt = _check(target, q_trg, "trg2src q_trg", "[*b, ")
@@ -387,7 +450,8 @@ def trg2src(
     pl = ik.cast(plan(target, source, weights), dt)
     core = functools.partial(_trg2src_core, src=source, trg=target, n_iters=weights.n_iters, grip=grip, wrist=wrist, fingers=fingers)
     mt, ms = target.mjx_model, source.mjx_model  # built (cached) outside any trace
-    f = jax.vmap(lambda a, b: core(mt, ms, pl, a, b))
+    T = jnp.asarray(np.linalg.inv(_check_T(T_src_trg, "trg2src T_src_trg")), dt)  # source base in the target's
+    f = jax.vmap(lambda a, b: core(mt, ms, pl, a, b, T))
     out = f(jnp.asarray(qt.reshape((-1, target.nq)), dt), jnp.asarray(qs.reshape((-1, source.nq)), dt))
     return out.reshape(batch + (source.nq,))
 
@@ -398,9 +462,9 @@ class TipResiduals(NamedTuple):
 
 
 @jax.jit
-def _residuals_core(ma, mb, pl: Plan, q_a, q_b):
+def _residuals_core(ma, mb, pl: Plan, q_a, q_b, T_a_b):
     def one(qa, qb):
-        pos, rot = tip_targets(pl, ik.frames(ma, pl.a.kin, qa), g_of_q(pl.a, qa), g_of_q(pl.b, qb))
+        pos, rot = tip_targets(pl, in_base(ik.frames(ma, pl.a.kin, qa), T_a_b), g_of_q(pl.a, qa), g_of_q(pl.b, qb))
         fb = ik.frames(mb, pl.b.kin, qb)
         dp = jnp.linalg.norm(fb.pos[:2] - pos[:2], axis=-1)
         dr = jnp.linalg.norm(jax.vmap(lambda R, Rt: ik.so3_log(R.T @ Rt))(fb.rot[:2], rot[:2]), axis=-1)
@@ -409,8 +473,10 @@ def _residuals_core(ma, mb, pl: Plan, q_a, q_b):
     return jax.vmap(one)(q_a, q_b)
 
 
-def tip_residuals(a: Embodiment, q_a: Float[Array, "*b nq_a"], b: Embodiment, q_b: Float[Array, "*b nq_b"]) -> TipResiduals:
-    """Tip errors of b at q_b against a's tips at q_a (either direction; batch shapes must match)."""
+def tip_residuals(a: Embodiment, q_a: Float[Array, "*b nq_a"], b: Embodiment, q_b: Float[Array, "*b nq_b"],
+                  T_a_b: Float[Array, "4 4"] | None = None) -> TipResiduals:
+    """Tip errors of b at q_b against a's tips at q_a (either direction; batch shapes must match).
+    T_a_b: b's base pose in a's base frame (None: the same base)."""
     _common(a, b)
     qa = _check(a, q_a, "tip_residuals q_a", "[*b, ")
     qb = _check(b, q_b, "tip_residuals q_b", "[*b, ")
@@ -419,5 +485,6 @@ def tip_residuals(a: Embodiment, q_a: Float[Array, "*b nq_a"], b: Embodiment, q_
     dt = _dtype()
     pl = ik.cast(plan(a, b, SRC2TRG), dt)
     batch = qa.shape[:-1]
-    r = _residuals_core(a.mjx_model, b.mjx_model, pl, jnp.asarray(qa.reshape(-1, a.nq), dt), jnp.asarray(qb.reshape(-1, b.nq), dt))
+    r = _residuals_core(a.mjx_model, b.mjx_model, pl, jnp.asarray(qa.reshape(-1, a.nq), dt),
+                        jnp.asarray(qb.reshape(-1, b.nq), dt), jnp.asarray(_check_T(T_a_b, "tip_residuals T_a_b"), dt))
     return TipResiduals(*(x.reshape(batch + (2,)) for x in r))

@@ -200,6 +200,30 @@ def test_box_qp_matches_daqp():
         assert n_active > 20  # the cases exercise the active set, not only the interior
 
 
+def test_box_qp_with_pinned_dofs_matches_daqp():
+    """DOFs with lo = hi (retarget's fingers="set" pins the fingers so) stay fixed from the first
+    pass: a pinned DOF released on a multiplier sign flip would spend the pass budget."""
+    import qpsolvers
+
+    rng = np.random.default_rng(0)  # 2 of these 240 ended 3e-4 .. 4e-3 off when pins were released
+    n = 23
+    with enable_x64(True):
+        f = jax.jit(ik.box_qp)
+        worst = 0.0
+        for _ in range(240):
+            A = rng.normal(size=(n, n))
+            H = A @ A.T / n + 0.05 * np.eye(n)
+            c = rng.normal(size=n)
+            lo, hi = -rng.uniform(0.0, 0.3, n), rng.uniform(0.0, 0.3, n)
+            pin = rng.random(n) < 0.5
+            lo[pin] = hi[pin] = 0.0
+            ref = qpsolvers.solve_qp(H, c, lb=lo, ub=hi, solver="daqp")
+            x = np.asarray(f(jnp.asarray(H), jnp.asarray(c), jnp.asarray(lo), jnp.asarray(hi)))
+            assert np.all(x[pin] == 0.0)
+            worst = max(worst, float(np.abs(x - ref).max()))
+        assert worst < 1e-8, f"box QP off daqp by {worst:.2e}"
+
+
 def test_box_qp_is_not_clipping():
     """A coupled H where clipping the unconstrained step is wrong; the active set is right."""
     H = np.array([[1.0, 0.9], [0.9, 1.0]])

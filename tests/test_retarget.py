@@ -109,6 +109,36 @@ def test_trg2src_gripper_is_analytic_from_tip_distance(src, trip):
     np.testing.assert_allclose(w_src, np.clip(w_off, widths.min(), widths.max()), atol=1e-3)
 
 
+def test_another_arm_retargets_through_its_mount(src):
+    """The YAM is another arm: its tips reach the source's only with its base placed
+    (`mount_at_home`); errors measured with MuJoCo's FK, the mount applied by hand."""
+    trg = robots.load("yam")
+    T = rt.mount_at_home(src, trg)
+    assert np.allclose(T[2, :3], [0, 0, 1]) and np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3))  # upright, rigid
+    home_s, home_t = src.qpos(src.arm_home(), 0.0), trg.qpos(trg.arm_home(), 0.0)
+    mid = lambda tips: tips.mean(axis=-2)  # noqa: E731
+    to_src = lambda p: p @ T[:3, :3].T + T[:3, 3]  # noqa: E731  target base coordinates -> source base
+    np.testing.assert_allclose(to_src(mid(_tips(trg, home_t))), mid(_tips(src, home_s)), atol=1e-6)
+    q_src = _source_chunk(src)
+    errs = {}
+    for name, TT in (("same base", None), ("mount", T)):
+        q_now = np.asarray(rt.src2trg(src, trg, q_src[:1], home_t, weights=dataclasses.replace(W_S2T, n_iters=400),
+                                      T_src_trg=TT))[0]
+        q_trg = np.asarray(rt.src2trg(src, trg, q_src[1:], q_now, weights=W_S2T, T_src_trg=TT))
+        p_trg = _tips(trg, q_trg) if TT is None else to_src(_tips(trg, q_trg))
+        errs[name] = np.linalg.norm(p_trg - _tips(src, q_src[1:]), axis=-1)
+    assert errs["same base"].max() > 0.04, "on the source's base the YAM cannot reach these tips"
+    assert errs["mount"].max() < 5e-3, f"mounted YAM tips off by {1e3 * errs['mount'].max():.2f} mm"
+    r = rt.tip_residuals(src, q_src[1:], trg, q_trg, T_a_b=T)
+    np.testing.assert_allclose(np.asarray(r.pos), errs["mount"], atol=2e-5)
+    q_back = np.asarray(rt.trg2src(trg, src, q_trg, q_src[:-1], weights=W_T2S, T_src_trg=T))
+    assert np.linalg.norm(_tips(src, q_back) - _tips(src, q_src[1:]), axis=-1).max() < 6e-3
+    with pytest.raises(ValueError, match="not a rigid transform"):
+        rt.src2trg(src, trg, q_src[1:], q_now, T_src_trg=2 * np.eye(4))
+    with pytest.raises(ValueError, match="4x4 pose"):
+        rt.trg2src(trg, src, q_trg[0], q_src[0], T_src_trg=np.eye(3))
+
+
 @pytest.mark.parametrize("name", ["franka_robotiq", "franka_umi", "franka_hand", "yam"])
 def test_g_of_q_inverts_qpos(name):
     emb = robots.load(name)
