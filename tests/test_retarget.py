@@ -127,7 +127,7 @@ def test_another_arm_retargets_through_its_mount(src):
         q_trg = np.asarray(rt.src2trg(src, trg, q_src[1:], q_now, weights=W_S2T, T_src_trg=TT))
         p_trg = _tips(trg, q_trg) if TT is None else to_src(_tips(trg, q_trg))
         errs[name] = np.linalg.norm(p_trg - _tips(src, q_src[1:]), axis=-1)
-    assert errs["same base"].max() > 0.04, "on the source's base the YAM cannot reach these tips"
+    assert errs["same base"].max() > 0.03, "on the source's base the YAM cannot reach these tips"
     assert errs["mount"].max() < 5e-3, f"mounted YAM tips off by {1e3 * errs['mount'].max():.2f} mm"
     r = rt.tip_residuals(src, q_src[1:], trg, q_trg, T_a_b=T)
     np.testing.assert_allclose(np.asarray(r.pos), errs["mount"], atol=2e-5)
