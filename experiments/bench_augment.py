@@ -8,7 +8,8 @@ batch (roll-fill, capsules, disks), then `patch_mask` (P = 14 -> 256 tokens). In
 synthetic: gripper masks of varying opening on textured uint8 scenes, already on the device.
 Reports compile time separately, then augmented images/s over `--iters` steps dispatched
 back to back and synchronised with block_until_ready at the end (steady-state throughput).
-`--breakdown` also times sampling alone and augmentation without the patch mask.
+`--breakdown` also times sampling alone, augmentation without the patch mask, and openpi's image
+augmentation of two cameras (`augment_images`, the train step's other augmentation).
 
 Runs unchanged on CPU and GPU (jax picks the default backend; JAX_PLATFORMS=cpu forces CPU).
 Goal (issue 4): >= 50,000 images/s on one H100 at batch 256. Expected on the project's 2-core
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from cloak_jax.augment import AugmentConfig, augment, patch_mask, sample_params
+from cloak_jax.augment import AugmentConfig, augment, augment_images, patch_mask, sample_params
 from cloak_jax.augment_figure import synthetic_gripper_mask, synthetic_scene
 
 
@@ -41,7 +42,7 @@ class Args:
     patch_size: int = 14  # ViT patch size P, px
     n_scenes: int = 8  # distinct synthetic scenes, tiled over the batch
     seed: int = 0  # root PRNG seed
-    breakdown: bool = False  # also time sampling alone and augmentation without patch_mask
+    breakdown: bool = False  # also time sampling alone, augmentation without patch_mask, openpi's image aug
 
 
 def make_batch(args: Args) -> tuple[jax.Array, jax.Array]:
@@ -71,8 +72,13 @@ def make_steps(config: AugmentConfig, patch_size: int) -> dict[str, callable]:
     def sample_only(root, step, images, masks):
         return jax.vmap(sample_params)(keys_for(root, step, images.shape[0]), masks)
 
+    def image_aug(root, step, images, masks):  # openpi's, on both cameras (the step's second stage)
+        x = images.astype(jnp.float32) / 127.5 - 1.0
+        return augment_images(jax.random.fold_in(root, step), {"wrist": x, "exterior": x})
+
     del config  # the defaults are the paper's; pass a config through augment to bench others
-    return {"augment + patch_mask": jax.jit(full), "augment": jax.jit(no_patch), "sample_params": jax.jit(sample_only)}
+    return {"augment + patch_mask": jax.jit(full), "augment": jax.jit(no_patch), "sample_params": jax.jit(sample_only),
+            "openpi image aug (2 cams)": jax.jit(image_aug)}
 
 
 def bench(name: str, step_fn, args: Args, images, masks) -> float:
@@ -92,7 +98,7 @@ def bench(name: str, step_fn, args: Args, images, masks) -> float:
     dt = time.perf_counter() - t0
     rate = args.batch_size * args.iters / dt
     print(
-        f"{name:>22}: compile {compile_s:6.2f} s | {1e3 * dt / args.iters:8.3f} ms/step | "
+        f"{name:>26}: compile {compile_s:6.2f} s | {1e3 * dt / args.iters:8.3f} ms/step | "
         f"{rate:12,.0f} images/s"
     )
     return rate

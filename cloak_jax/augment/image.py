@@ -10,7 +10,7 @@ train=True), one draw per image:
 
 The wrist camera gets the colour jitter only: a geometric transform would move the end-effector
 away from the rendered mask and the patch mask voted from it. Here the crop, resize and rotation
-are one bilinear resampling (`jax.scipy.ndimage.map_coordinates`), and the jitter is applied in
+are one bilinear resampling (zeros outside the image), and the jitter is applied in
 the fixed order brightness, contrast, saturation, each followed by a clip to [0, 1]; the ranges are
 openpi's, the exact interpolation and jitter order are ours.
 
@@ -81,8 +81,25 @@ def resample_crop_rotate(image: Float[Array, "h w c"], oy, ox, crop_hw: tuple[in
     # ... -> the crop -> the source image
     sy = (ry + 0.5) * (ch / h) - 0.5 + jnp.asarray(oy, jnp.float32)
     sx = (rx + 0.5) * (cw / w) - 0.5 + jnp.asarray(ox, jnp.float32)
-    sample = lambda c: jax.scipy.ndimage.map_coordinates(image[..., c], [sy, sx], order=1, mode="constant")  # noqa: E731
-    return jnp.stack([sample(c) for c in range(image.shape[-1])], axis=-1)
+    return _bilinear(image, sy, sx)
+
+
+def _bilinear(image: Float[Array, "h w c"], sy: Float[Array, "h w"], sx: Float[Array, "h w"]) -> Float[Array, "h w c"]:
+    """image sampled at (sy, sx) (pixel indices), bilinear, zero outside; the four taps are
+    gathered with every channel at once (map_coordinates per channel is ~5x slower on CPU)."""
+    h, w, c = image.shape
+    y0, x0 = jnp.floor(sy), jnp.floor(sx)
+    fy, fx = (sy - y0)[..., None], (sx - x0)[..., None]
+    flat = image.reshape(h * w, c)
+    y0, x0 = y0.astype(jnp.int32), x0.astype(jnp.int32)
+
+    def tap(yy, xx):
+        inside = ((yy >= 0) & (yy < h) & (xx >= 0) & (xx < w))[..., None]
+        v = flat[jnp.clip(yy, 0, h - 1) * w + jnp.clip(xx, 0, w - 1)]
+        return jnp.where(inside, v, 0.0)
+
+    return ((1 - fy) * ((1 - fx) * tap(y0, x0) + fx * tap(y0, x0 + 1))
+            + fy * ((1 - fx) * tap(y0 + 1, x0) + fx * tap(y0 + 1, x0 + 1)))
 
 
 def color_jitter(key: jax.Array, image: Float[Array, "h w 3"], brightness: float = 0.3, contrast: float = 0.4,
