@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -84,7 +85,9 @@ def save_norm_stats(stats: NormStats, path: Path, source: dict | None = None) ->
     raw = stats_to_json(stats)
     if source is not None:
         raw["source"] = source
-    path.write_text(json.dumps(raw, indent=2))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(raw, indent=2))
+    os.replace(tmp, path)  # atomic: a reader never sees half a file
     return path
 
 

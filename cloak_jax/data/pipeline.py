@@ -38,6 +38,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import warnings
 from pathlib import Path
 
 import grain
@@ -180,28 +181,28 @@ def write_norm_stats(config: DataConfig, episodes: Episodes | None = None) -> Pa
 
 
 def stale_norm_stats(config: DataConfig, episodes: Episodes) -> str | None:
-    """Why the statistics at the default path do not belong to this config's train split
-    (None: they do, or they are missing, or `config.norm_stats` names a file explicitly — an
-    explicit file, e.g. openpi's DROID statistics, is used as given)."""
+    """Why the statistics at the default path do not belong to this config's train split (None:
+    they do, or they are missing, or they carry no split record — written before records existed
+    or copied in; `make_loader` warns about those —, or `config.norm_stats` names a file
+    explicitly: an explicit file, e.g. openpi's DROID statistics, is used as given)."""
     path = norm_stats_path(config)
     if config.norm_stats or not path.is_file():
         return None
     src = nrm.norm_stats_source(path)
     digest = episodes.split_digest("train")
-    if src is None or src.get("digest") != digest:
-        had = ("no split record" if src is None else
-               f"train split {src.get('digest')} ({src.get('episodes')} episodes, val_fraction "
-               f"{src.get('val_fraction')}, split_seed {src.get('split_seed')}, calibration table "
-               f"{src.get('calibration_table')})")
-        return (f"{path} holds statistics of {had}, but this config's train split is {digest} "
-                f"({len(episodes.episodes('train'))} episodes, val_fraction {config.val_fraction}, "
-                f"split_seed {config.split_seed}, calibration table {config.calibration_table})")
-    return None
+    if src is None or src.get("digest") == digest:
+        return None
+    return (f"{path} holds statistics of train split {src.get('digest')} ({src.get('episodes')} episodes, "
+            f"val_fraction {src.get('val_fraction')}, split_seed {src.get('split_seed')}, calibration table "
+            f"{src.get('calibration_table')}), but this config's train split is {digest} "
+            f"({len(episodes.episodes('train'))} episodes, val_fraction {config.val_fraction}, "
+            f"split_seed {config.split_seed}, calibration table {config.calibration_table})")
 
 
 def ensure_norm_stats(config: DataConfig, episodes: Episodes | None = None) -> str | None:
-    """Write the default-path statistics when missing or stale (`stale_norm_stats`); an explicit
-    `config.norm_stats` is never rewritten. Returns what was done (None: nothing)."""
+    """Write the default-path statistics when missing or stale (`stale_norm_stats`: another
+    split's). A file without a split record and an explicit `config.norm_stats` are never
+    rewritten. Returns what was done (None: nothing). Multi-process: call it on one process."""
     if config.norm_stats:
         return None
     episodes = episodes or open_episodes(config)
@@ -278,6 +279,11 @@ def make_loader(config: DataConfig, split: str = "train", *, shuffle: bool | Non
     if stale:
         raise ValueError(f"{stale}; recompute them with cloak_jax.data.write_norm_stats(config) (the trainer "
                          f"does so itself), or name a file on purpose with DataConfig(norm_stats=...)")
+    if not config.norm_stats and nrm.norm_stats_source(norm_stats_path(config)) is None:
+        warnings.warn(f"{norm_stats_path(config)} records no train split (written before split records, or copied "
+                      f"in): it is used as it is, whichever split it came from. To recompute it over this split, "
+                      f"delete it or call cloak_jax.data.write_norm_stats(config); to keep a file on purpose, name "
+                      f"it with DataConfig(norm_stats=...)", UserWarning, stacklevel=2)
     shuffle = (split == "train") if shuffle is None else shuffle
     num_epochs = (None if split == "train" else 1) if num_epochs is None else num_epochs
     shard = grain.sharding.ShardOptions(shard_index=shard_index, shard_count=shard_count, drop_remainder=True)

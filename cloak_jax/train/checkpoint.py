@@ -34,7 +34,7 @@ class CheckpointDirError(ValueError):
 
 # Fields added to TrainConfig after runs were written, with the value those runs implicitly had
 # (a run.json without the field ran so; resuming it needs the same value, not the new default).
-ADDED_FIELDS: dict[str, Any] = {"tokenizer": "byte", "image_augment": False}
+ADDED_FIELDS: dict[str, Any] = {"tokenizer": "byte", "image_augment": False, "norm_stats": None}
 
 
 def prepare_dir(config: TrainConfig) -> Path:
@@ -61,6 +61,9 @@ def prepare_dir(config: TrainConfig) -> Path:
         if diff:
             detail = ", ".join(f"{k}: {theirs['fingerprint'].get(k)!r} -> {mine['fingerprint'].get(k)!r}"
                                for k in diff[:6])
+            if "tokenizer" in diff and theirs["fingerprint"].get("tokenizer") == "byte" and config.init_weights:
+                detail += (" (that run fed byte ids to openpi's weights, which read PaliGemma's vocabulary: "
+                           "it cannot be continued meaningfully; start a new run)")
             raise CheckpointDirError(
                 f"{path} holds checkpoints of config {theirs.get('config')!r}, which differs from this run "
                 f"({config.name!r}) in {detail}. Use another --checkpoint-dir, or --overwrite to discard them.")

@@ -55,6 +55,8 @@ class TrainConfig:
     dataset_dir: str | None = None  # LeRobot-layout root (real DROID or the synthetic dataset)
     make_fixture: bool = False  # generate the small synthetic fixture at dataset_dir if it is missing
     calibration_table: str | None = None  # per-episode T_ee_cam table (JSON lines); None: the dataset's
+    norm_stats: str | None = None  # openpi norm_stats.json used as given; None: <dataset>/meta/norm_stats.json
+    #   (recomputed over the train split when missing or another split's)
     val_fraction: float = 0.05  # share of kept episodes held out for validation (deterministic by episode)
     data_workers: int = 0  # grain worker processes (0: in-process; the data order depends on it)
     data_read_threads: int = 8  # grain reader threads (video decoding)

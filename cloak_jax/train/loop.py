@@ -52,6 +52,11 @@ def make_data(config: TrainConfig, model_config) -> Data:
     if config.dataset_dir is None:
         from cloak_jax.train.source import ArrayIterator, toy_frames
 
+        if config.tokenizer != "byte" or config.norm_stats:
+            raise ValueError("the toy source (dataset_dir = None) tokenizes bytes and normalizes by its own "
+                             f"statistics; tokenizer = {config.tokenizer!r} / norm_stats = {config.norm_stats!r} "
+                             "need a dataset: set dataset_dir")
+
         n_val = max(1, config.toy_episodes // 4)  # the last episodes are held out
         frames = toy_frames(config.toy_episodes + n_val, config.toy_frames, max_token_len=model_config.max_token_len,
                             src_hw=config.wrist_src_hw, embodiment=config.source_embodiment, seed=config.seed,
@@ -78,7 +83,7 @@ def _loader_data(config: TrainConfig, model_config) -> Data:
     dc = cdata.DataConfig(root=str(root), calibration_table=config.calibration_table, batch_size=config.batch_size,
                           seed=config.seed, max_token_len=model_config.max_token_len, val_fraction=config.val_fraction,
                           read_threads=config.data_read_threads, worker_count=config.data_workers,
-                          tokenizer=config.tokenizer)
+                          tokenizer=config.tokenizer, norm_stats=config.norm_stats)
     vocab = cdata.pipeline.make_tokenizer(dc).text.vocab_size
     if vocab > model_config.vocab_size:
         raise ValueError(f"tokenizer {config.tokenizer!r} has {vocab} ids but model {config.model!r} embeds only "
@@ -91,9 +96,14 @@ def _loader_data(config: TrainConfig, model_config) -> Data:
         raise ValueError(f"{root}: the wrist video {episodes.layout.wrist!r} is {hw[0]} x {hw[1]} but the config's "
                          f"wrist_src_hw is {tuple(config.wrist_src_hw)}: the rendered masks would not line up; "
                          f"set wrist_src_hw = {list(hw)} (and the intrinsics for that size)")
-    done = cdata.pipeline.ensure_norm_stats(dc, episodes)
-    if done:
-        print(done, flush=True)
+    if jax.process_index() == 0:  # one writer; the others wait for it
+        done = cdata.pipeline.ensure_norm_stats(dc, episodes)
+        if done:
+            print(done, flush=True)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("cloak_jax norm stats")
     train = iter(cdata.make_loader(dc, "train", episodes=episodes))
     val: list[dict] = []
     if config.num_val_batches and episodes.num_frames("val") >= config.batch_size:

@@ -225,7 +225,7 @@ def check_batch(batch: dict, model_config: ModelConfig, batch_size: int) -> dict
         a = batch[k] if hasattr(batch[k], "dtype") else np.asarray(batch[k])
         ok_shape = len(a.shape) == len(shape) and all(s is None or s == d for s, d in zip(shape, a.shape))
         ok_dtype = (a.dtype == np.bool_ if kind == "bool" else a.dtype == np.uint8 if kind == "uint8"
-                    else np.issubdtype(a.dtype, getattr(np, kind)))
+                    else jnp.issubdtype(a.dtype, getattr(jnp, kind)))  # jnp's: bfloat16 is floating
         if not (ok_shape and ok_dtype):
             want = "x".join("n" if s is None else str(s) for s in shape)
             raise ValueError(f"batch[{k!r}] is {a.dtype}{list(a.shape)}, expected {kind} [{want}] ({what})")

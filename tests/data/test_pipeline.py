@@ -237,3 +237,9 @@ def test_norm_stats_of_another_split_are_refused_then_recomputed(config, tmp_pat
     explicit.write_text(json.dumps(stats_to_json(loader.norm_stats)))
     assert make_loader(dataclasses.replace(config, norm_stats=str(explicit))).norm_stats["state"].q99.shape == (8,)
     assert ensure_norm_stats(dataclasses.replace(config, norm_stats=str(explicit))) is None
+    # a default-path file without a split record (older versions, or copied in) is kept, with a warning
+    default = tmp_path / "ds" / "meta" / "norm_stats.json"
+    default.write_text(explicit.read_text())
+    assert ensure_norm_stats(config) is None and default.read_text() == explicit.read_text()
+    with pytest.warns(UserWarning, match="records no train split"):
+        make_loader(config)

@@ -63,6 +63,11 @@ def test_bad_values_are_named():
         TrainConfig(compute_dtype="fp16")
     with pytest.raises(ValueError, match="paligemma_tokenizer.model"):  # openpi weights + byte ids
         TrainConfig(model="pi05", init_weights="checkpoints/pi05_base/params")
+    from cloak_jax.train.loop import make_data
+
+    with pytest.raises(ValueError, match="toy source .* need a dataset"):  # the toy source has byte ids only
+        cfg = TrainConfig(tokenizer="paligemma_tokenizer.model")
+        make_data(cfg, cfg.model_config())
     for name in ("droid_cloak", "droid_noaug", "droid_overlap", "droid_nomask"):  # the paper's recipe sets it
         assert get_config(name).tokenizer.endswith("paligemma_tokenizer.model"), name
     assert dataclasses.is_dataclass(TrainConfig)
@@ -76,7 +81,7 @@ def test_a_run_written_before_a_field_existed_resumes_with_that_runs_value(tmp_p
     cfg = get_config("debug_cloak").replace(checkpoint_dir=str(tmp_path / "run"))
     prepare_dir(cfg)
     run = json.loads((tmp_path / "run" / RUN_FILE).read_text())
-    for k in ("tokenizer", "image_augment"):
+    for k in ("tokenizer", "image_augment", "norm_stats"):
         del run["fingerprint"][k]  # as an older version wrote it
     (tmp_path / "run" / RUN_FILE).write_text(json.dumps(run))
     # that run used byte ids and no image augmentation: resuming it needs the same

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -97,5 +98,7 @@ def test_bad_batches_are_named(toy):
         check_batch({**b, "token_mask": b["token_mask"][:, :-1]}, mcfg, 4)
     with pytest.raises(ValueError, match=r"batch\['qpos_src'\] is int64\[4, 8\], expected floating \[4xn\]"):
         check_batch({**b, "qpos_src": b["qpos_src"].astype(np.int64)}, mcfg, 4)
+    check_batch({**b, "actions": np.nan_to_num(b["actions"]), "qpos_src": b["qpos_src"].astype(jnp.bfloat16),
+                 "tokens": b["tokens"].astype(np.int16)}, mcfg, 4)  # other float / int widths are fine
     with pytest.raises(ValueError, match=r"batch\['T_ee_cam'\].*expected floating \[4x4x4\]"):
         check_batch({**b, "T_ee_cam": b["T_ee_cam"][:, :3]}, mcfg, 4)
