@@ -98,36 +98,25 @@ def test_noaug_and_nomask(toy):
     assert not np.asarray(none.patch_mask).any() and np.array_equal(np.asarray(none.wrist), b["wrist"])
 
 
-def test_overlap_masks_contain_the_known_target(toy):
-    b = take(toy, [2, 7, 15, 23])
+def test_overlap_masks_contain_one_known_target(toy):
+    """debug_overlap knows two targets (UMI, YAM): every sample gets M u T_i(g) of one target i,
+    over the batch both are drawn; training removes disks from it and adds nothing."""
     p = pipeline("overlap")
+    assert get_config("debug_overlap").overlap_targets == ("franka_umi", "yam")
+    b = take(toy, [2, 7, 15, 23] * 3)
     g = b["qpos_src"][:, 7]
-    targets = np.stack([np.asarray(augment.target_mask(jnp.asarray(p.target_sdfs[0]), gg)) for gg in g])
-    assert targets.any(axis=(1, 2)).all()
-    ref = reference_masks(b, get_config("debug_overlap").mask_dilate_px)
-    ev = from_source("overlap", False)(jax.random.key(0), b["wrist"], ref, g)
-    np.testing.assert_array_equal(np.asarray(ev.mask), ref | targets)  # one target: M u T(g)
-    tr = from_source("overlap", True)(jax.random.key(0), b["wrist"], ref, g)
-    # training: (M u T(g)) minus disks -- never more than M u T(g), and disks removed something
-    assert not (np.asarray(tr.mask) & ~(ref | targets)).any()
-    assert (np.asarray(tr.mask) != (ref | targets)).any()
-
-
-def test_overlap_draws_each_known_target(toy):
-    """Several known targets (the paper's: each evaluated one): every sample gets M u T_i(g) of one
-    target i, and over a batch of keys every target is drawn."""
-    p = MaskPipeline(get_config("debug_overlap").replace(overlap_targets=("franka_umi", "yam")))
-    b = take(toy, [2] * 16)
-    g = b["qpos_src"][:, 7]
-    ref = reference_masks(b, get_config("debug_overlap").mask_dilate_px)
     per = np.stack([np.stack([np.asarray(augment.target_mask(jnp.asarray(p.target_sdfs[i]), gg)) for gg in g])
                     for i in range(2)])  # [target, b, h, w]
-    assert (per[0] != per[1]).any()  # the two targets' masks differ
-    ev = jax.jit(lambda k, w, m, gg: p.from_source(k, w, m, gg, train=False))(jax.random.key(1), b["wrist"], ref, g)
-    got = np.asarray(ev.mask)
-    which = [[np.array_equal(got[j], ref[j] | per[i, j]) for i in range(2)] for j in range(len(g))]
-    assert all(any(w) for w in which)  # each sample: the source and one target
-    assert {i for w in which for i in range(2) if w[i] and not w[1 - i]} == {0, 1}  # both drawn
+    assert per.any(axis=(2, 3)).all() and (per[0] != per[1]).any()
+    ref = reference_masks(b, get_config("debug_overlap").mask_dilate_px)
+    got = np.asarray(from_source("overlap", False)(jax.random.key(1), b["wrist"], ref, g).mask)
+    which = np.asarray([[np.array_equal(got[j], ref[j] | per[i, j]) for i in range(2)] for j in range(len(g))])
+    assert which.any(axis=1).all()  # each sample: the source and one target
+    assert (which[:, 0] & ~which[:, 1]).any() and (which[:, 1] & ~which[:, 0]).any()  # both drawn
+    union = ref | per.any(axis=0)
+    tr = np.asarray(from_source("overlap", True)(jax.random.key(0), b["wrist"], ref, g).mask)
+    assert not (tr & ~union).any()  # training: (M u T_i(g)) minus disks, never more
+    assert (tr != got).any()
 
 
 def test_patch_masks_reach_the_model_through_the_jitted_step(toy):
