@@ -237,18 +237,15 @@ def in_base(fr: ik.Frames, T_a_b: Float[Array, "4 4"]) -> ik.Frames:
     return fr._replace(pos=(fr.pos - t) @ R, rot=jnp.einsum("ji,kjl->kil", R, fr.rot))
 
 
-def _solve_one(ma, mb, pl: Plan, q_a, q_b0, g_b, n_iters: int, wrist: str, fingers: str, q_wrist=None, T_a_b=None):
+def _solve_one(ma, mb, pl: Plan, q_a, q_b0, g_b, n_iters: int, wrist: str, fingers: str, q_wrist, T_a_b):
     """IK of b's tips onto a's tips at q_a, from q_b0 (also the posture target); b's qpos.
-    T_a_b: b's base pose in a's base frame (None: the same base).
+    T_a_b: b's base pose in a's base frame (identity: the same base).
 
     fingers="set": b's finger DOFs are pinned at q_b0's values (their limits collapse to that
     value, so the exact box step never moves them) and only the arm solves. wrist="initial":
     the wrist regularizer keeps b's flange orientation at q_wrist (default q_b0).
     """
-    fa = ik.frames(ma, pl.a.kin, q_a)
-    if T_a_b is not None:
-        fa = in_base(fa, T_a_b)
-    pos, rot = tip_targets(pl, fa, g_of_q(pl.a, q_a), g_b)
+    pos, rot = tip_targets(pl, in_base(ik.frames(ma, pl.a.kin, q_a), T_a_b), g_of_q(pl.a, q_a), g_b)
     if wrist == "initial":  # the wrist regularizer keeps b's initial wrist orientation instead
         rot = rot.at[2].set(ik.frames(mb, pl.b.kin, q_b0 if q_wrist is None else q_wrist).rot[2])
     kn = pl.b.kin
@@ -342,9 +339,8 @@ def _grasp_pose(emb: Embodiment, q) -> tuple[np.ndarray, np.ndarray]:
     m, d = emb.mj_model, mujoco.MjData(emb.mj_model)
     d.qpos[:] = np.asarray(q, np.float64)
     mujoco.mj_kinematics(m, d)
-    g = float(np.clip(np.sum((d.qpos - s.g_a) * s.g_b) / np.sum(s.g_b**2), 0.0, 1.0))
     ee = m.body(emb.ee_body).id
-    C = s.C_ee_grasp[int(round(g * (len(s.g_grid) - 1)))]
+    C = np.asarray(s.C_ee_grasp)[int(_at(s, g_of_q(s, d.qpos)))]
     p = 0.5 * (d.site_xpos[m.site(emb.tip_sites[0]).id] + d.site_xpos[m.site(emb.tip_sites[1]).id])
     return d.xmat[ee].reshape(3, 3) @ C, p
 

@@ -215,20 +215,18 @@ def check_batch(batch: dict, model_config: ModelConfig, batch_size: int) -> dict
         raise ValueError(f"batch lacks {missing}; a training batch needs {STEP_KEYS} (cloak_jax.data contract)")
     px = model_config.vit.image_size
     b, l = batch_size, (batch["tokens"].shape[1] if np.ndim(batch["tokens"]) == 2 else -1)
-    expect = {"wrist": ((b, px, px, 3), "uint8", f"letterbox images to {px} x {px} uint8"),
-              "exterior": ((b, px, px, 3), "uint8", f"letterbox images to {px} x {px} uint8"),
-              "T_ee_cam": ((b, 4, 4), "floating", "the episode's wrist-camera pose"),
-              "qpos_src": ((b, None), "floating", "raw arm joints, then the gripper g"),
-              "tokens": ((b, l), "integer", "prompt token ids, [b, l]"),
-              "token_mask": ((b, l), "bool", "True on real prompt tokens, same shape as tokens")}
+    images = f"letterbox images to {px} x {px} uint8"
+    expect = {"wrist": ((b, px, px, 3), jnp.uint8, images), "exterior": ((b, px, px, 3), jnp.uint8, images),
+              "T_ee_cam": ((b, 4, 4), jnp.floating, "the episode's wrist-camera pose"),
+              "qpos_src": ((b, None), jnp.floating, "raw arm joints, then the gripper g"),
+              "tokens": ((b, l), jnp.integer, "prompt token ids, [b, l]"),
+              "token_mask": ((b, l), jnp.bool_, "True on real prompt tokens, same shape as tokens")}
     for k, (shape, kind, what) in expect.items():
         a = batch[k] if hasattr(batch[k], "dtype") else np.asarray(batch[k])
         ok_shape = len(a.shape) == len(shape) and all(s is None or s == d for s, d in zip(shape, a.shape))
-        ok_dtype = (a.dtype == np.bool_ if kind == "bool" else a.dtype == np.uint8 if kind == "uint8"
-                    else jnp.issubdtype(a.dtype, getattr(jnp, kind)))  # jnp's: bfloat16 is floating
-        if not (ok_shape and ok_dtype):
+        if not (ok_shape and jnp.issubdtype(a.dtype, kind)):  # jnp's issubdtype: bfloat16 is floating
             want = "x".join("n" if s is None else str(s) for s in shape)
-            raise ValueError(f"batch[{k!r}] is {a.dtype}{list(a.shape)}, expected {kind} [{want}] ({what})")
+            raise ValueError(f"batch[{k!r}] is {a.dtype}{list(a.shape)}, expected {kind.__name__} [{want}] ({what})")
     if batch["tokens"].shape[1] > model_config.max_token_len:
         raise ValueError(f"tokens have length {batch['tokens'].shape[1]} > max_token_len "
                          f"{model_config.max_token_len} of model {model_config.name!r}")
