@@ -23,6 +23,10 @@ Stages (each writes into the output folder):
   7. train       - a short `debug_cloak` training run on it (masks rendered, augmented and voted
                    inside the jitted step), with validation: ``train_cloak/`` (checkpoint,
                    ``metrics.jsonl``, ``loss.png``).
+  8. deploy      - that run loaded as a `cloak_jax.policy.Policy` on the unseen UMI gripper, three
+                   closed-loop steps in a kinematic replay (MuJoCo wrist view -> trg2src -> UMI
+                   mask -> sampled chunk -> src2trg -> executed): ``deploy.png`` (what the model
+                   saw, masked patches dark), tip residuals in ``summary.json``.
 
 Runtime: ~9 min on the project's 2-core CPU while shared with other jobs (most of it compiling: the
 calibration solver, the rasterizer per embodiment, the train step).
@@ -187,6 +191,18 @@ def stage_train(out: Path, root: Path, steps: int, summary: dict) -> None:
     print(f"  validation loss {val}; wrote {out / 'train_cloak'}/")
 
 
+def stage_deploy(out: Path, summary: dict) -> None:
+    """The trained run deployed zero-shot on the UMI gripper (cloak_jax.policy)."""
+    from cloak_jax.policy_figure import deploy_figure
+
+    summary["deploy"] = res = deploy_figure(out / "train_cloak", out / "deploy.png", "franka_umi")
+    for r in res["steps"]:
+        print(f"  step {r['step']}: {r['masked_patches']} wrist patches masked, tips off by "
+              f"{r['state_tip_err_mm_max']:.2f} mm (state) / {r['chunk_tip_err_mm_max']:.2f} mm (chunk), "
+              f"{r['seconds']:.2f} s")
+    print(f"  wrote {out / 'deploy.png'}")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("out/quickstart"), help="output folder")
@@ -211,6 +227,8 @@ def main(argv=None) -> None:
     root = stage_data(args.out, train_config("debug_cloak").max_token_len)
     print("[7] train")
     stage_train(args.out, root, args.train_steps, summary)
+    print("[8] deploy")
+    stage_deploy(args.out, summary)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"done: results in {args.out}/")
 

@@ -11,40 +11,28 @@
 The batch contract is in `cloak_jax.data.pipeline`'s docstring (and `BATCH_KEYS`).
 """
 
-from cloak_jax.data.episodes import (
-    ACTION_HORIZON,
-    CalibrationRow,
-    Episodes,
-    Report,
-    read_calibration_table,
-    split_episodes,
-)
-from cloak_jax.data.figure import batch_sheet
-from cloak_jax.data.lerobot import Layout, LeRobotWriter, VideoReader, read_meta
-from cloak_jax.data.normalization import (
-    Stats,
-    compute_norm_stats,
-    load_norm_stats,
-    normalize,
-    save_norm_stats,
-    stats_from_json,
-    stats_to_json,
-    unnormalize,
-)
-from cloak_jax.data.pipeline import (
-    BATCH_KEYS,
-    DataConfig,
-    Loader,
-    ensure_norm_stats,
-    make_loader,
-    open_episodes,
-    write_norm_stats,
-)
+import importlib
 
-__all__ = [
-    "ACTION_HORIZON", "BATCH_KEYS", "CalibrationRow", "DataConfig", "Episodes", "Layout", "LeRobotWriter", "Loader",
-    "Report", "Stats", "VideoReader", "batch_sheet", "compute_norm_stats", "ensure_norm_stats", "load_norm_stats",
-    "make_loader",
-    "normalize", "open_episodes", "read_calibration_table", "read_meta", "save_norm_stats", "split_episodes",
-    "stats_from_json", "stats_to_json", "unnormalize", "write_norm_stats",
-]
+# Names are imported on first use (PEP 562), so `cloak_jax.data.normalization` (deployment, the
+# toy source) loads without the loader's dependencies (grain, pyarrow, opencv).
+_HOME = {
+    **dict.fromkeys(("ACTION_HORIZON", "CalibrationRow", "Episodes", "Report", "read_calibration_table",
+                     "split_episodes"), "episodes"),
+    "batch_sheet": "figure",
+    **dict.fromkeys(("Layout", "LeRobotWriter", "VideoReader", "read_meta"), "lerobot"),
+    **dict.fromkeys(("Stats", "compute_norm_stats", "load_norm_stats", "normalize", "save_norm_stats",
+                     "stats_from_json", "stats_to_json", "unnormalize"), "normalization"),
+    **dict.fromkeys(("BATCH_KEYS", "DataConfig", "Loader", "ensure_norm_stats", "make_loader", "open_episodes",
+                     "write_norm_stats"), "pipeline"),
+}
+__all__ = sorted(_HOME)
+
+
+def __getattr__(name: str):
+    if name in _HOME:
+        return getattr(importlib.import_module(f"cloak_jax.data.{_HOME[name]}"), name)
+    raise AttributeError(f"module 'cloak_jax.data' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_HOME))

@@ -48,7 +48,7 @@ import numpy as np
 from cloak_jax.data import normalization as nrm
 from cloak_jax.data.episodes import ACTION_HORIZON, Episodes
 from cloak_jax.letterbox import letterbox
-from cloak_jax.model.tokenizer import ByteTokenizer, PromptTokenizer, SentencePieceTokenizer
+from cloak_jax.model.tokenizer import PromptTokenizer, text_tokenizer
 
 BATCH_KEYS = ("wrist", "exterior", "state", "actions", "qpos_src", "T_ee_cam", "tokens", "token_mask",
               "episode_index", "frame_index")
@@ -86,8 +86,7 @@ class DataConfig:
 
 
 def make_tokenizer(config: DataConfig) -> PromptTokenizer:
-    text = ByteTokenizer() if config.tokenizer == "byte" else SentencePieceTokenizer(config.tokenizer)
-    return PromptTokenizer(text, config.max_token_len, on_overflow="truncate")
+    return PromptTokenizer(text_tokenizer(config.tokenizer), config.max_token_len, on_overflow="truncate")
 
 
 def _choice(seed: int, e: int, t: int, what: str) -> int:

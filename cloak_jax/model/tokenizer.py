@@ -69,6 +69,11 @@ class SentencePieceTokenizer:
         return self._sp.decode([int(i) for i in ids])
 
 
+def text_tokenizer(spec: str) -> TextTokenizer:
+    """The text tokenizer a config names: "byte" (`ByteTokenizer`) or a SentencePiece .model path."""
+    return ByteTokenizer() if spec == "byte" else SentencePieceTokenizer(spec)
+
+
 def discretize_state(state: np.ndarray, num_bins: int = NUM_STATE_BINS) -> np.ndarray:
     """Bin index in 0..num_bins-1 of each state entry (equal bins over [-1, 1])."""
     edges = np.linspace(-1.0, 1.0, num_bins + 1)[:-1]

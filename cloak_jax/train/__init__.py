@@ -12,11 +12,13 @@ patch vote, inside the step), `step` (TrainState, optimizer, jitted train/eval s
 
 from cloak_jax.train.checkpoint import CheckpointDirError as CheckpointDirError
 from cloak_jax.train.checkpoint import Checkpointer as Checkpointer
+from cloak_jax.train.checkpoint import run_config as run_config
 from cloak_jax.train.config import VARIANTS as VARIANTS
 from cloak_jax.train.config import TrainConfig as TrainConfig
 from cloak_jax.train.config import config_names as config_names
 from cloak_jax.train.config import get_config as get_config
 from cloak_jax.train.loop import Data as Data
+from cloak_jax.train.loop import load_checkpoint as load_checkpoint
 from cloak_jax.train.loop import load_params as load_params
 from cloak_jax.train.loop import make_data as make_data
 from cloak_jax.train.loop import train as train

@@ -23,7 +23,7 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
-from cloak_jax.train.config import TrainConfig
+from cloak_jax.train.config import TrainConfig, from_dict
 
 RUN_FILE = "run.json"
 
@@ -74,6 +74,23 @@ def prepare_dir(config: TrainConfig) -> Path:
     if jax.process_index() == 0:  # multi-host: one writer
         run_file.write_text(json.dumps(mine, indent=1, sort_keys=True))
     return path
+
+
+def run_config(path: str | Path) -> TrainConfig:
+    """The TrainConfig a checkpoint dir was written by (its run.json), pointing at that dir.
+
+    Fields that only say how long / where to run take their defaults; fields added after the run
+    was written take the value it implicitly had (`ADDED_FIELDS`).
+    """
+    path = Path(path).resolve()
+    run_file = path / RUN_FILE
+    if not run_file.is_file():
+        raise FileNotFoundError(f"{path} is not a training run's checkpoint dir ({RUN_FILE} missing); pass the "
+                                "--checkpoint-dir of experiments/train.py (default out/train/<config>)")
+    run = json.loads(run_file.read_text())
+    fp = {**ADDED_FIELDS, **run.get("fingerprint", {})}
+    name = fp.pop("name", run.get("config", "custom"))
+    return from_dict({**fp, "checkpoint_dir": str(path)}, name, str(run_file))
 
 
 class Checkpointer:

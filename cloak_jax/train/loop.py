@@ -50,7 +50,8 @@ class Data:
 def make_data(config: TrainConfig, model_config) -> Data:
     """The config's data: the toy in-memory source (dataset_dir None) or `cloak_jax.data`."""
     if config.dataset_dir is None:
-        from cloak_jax.train.source import ArrayIterator, toy_frames
+        from cloak_jax.data.normalization import stats_to_json
+        from cloak_jax.train.source import ArrayIterator, toy_frames, toy_norm_stats
 
         if config.tokenizer != "byte" or config.norm_stats:
             raise ValueError("the toy source (dataset_dir = None) tokenizes bytes and normalizes by its own "
@@ -65,14 +66,15 @@ def make_data(config: TrainConfig, model_config) -> Data:
         train = {k: v[~is_val] for k, v in frames.items()}
         val = ArrayIterator({k: v[is_val] for k, v in frames.items()}, config.batch_size, shuffle=False)
         return Data(ArrayIterator(train, config.batch_size, seed=config.seed),
-                    [next(val) for _ in range(config.num_val_batches)])
+                    [next(val) for _ in range(config.num_val_batches)],
+                    extra={"norm_stats": stats_to_json(toy_norm_stats(config.source_embodiment))})
     return _loader_data(config, model_config)
 
 
 def _loader_data(config: TrainConfig, model_config) -> Data:
     """`cloak_jax.data`'s grain loader over `config.dataset_dir` (the fixture made on demand)."""
     from cloak_jax import data as cdata
-    from cloak_jax.data import synthetic
+    from cloak_jax.data import pipeline, synthetic
 
     root = Path(config.dataset_dir)
     if config.make_fixture and not (root / "meta" / "info.json").is_file():
@@ -84,7 +86,7 @@ def _loader_data(config: TrainConfig, model_config) -> Data:
                           seed=config.seed, max_token_len=model_config.max_token_len, val_fraction=config.val_fraction,
                           read_threads=config.data_read_threads, worker_count=config.data_workers,
                           tokenizer=config.tokenizer, norm_stats=config.norm_stats)
-    vocab = cdata.pipeline.make_tokenizer(dc).text.vocab_size
+    vocab = pipeline.make_tokenizer(dc).text.vocab_size
     if vocab > model_config.vocab_size:
         raise ValueError(f"tokenizer {config.tokenizer!r} has {vocab} ids but model {config.model!r} embeds only "
                          f"{model_config.vocab_size}: use the tokenizer the model was made for (pi05: PaliGemma's, "
@@ -97,7 +99,7 @@ def _loader_data(config: TrainConfig, model_config) -> Data:
                          f"wrist_src_hw is {tuple(config.wrist_src_hw)}: the rendered masks would not line up; "
                          f"set wrist_src_hw = {list(hw)} (and the intrinsics for that size)")
     if jax.process_index() == 0:  # one writer; the others wait for it
-        done = cdata.pipeline.ensure_norm_stats(dc, episodes)
+        done = pipeline.ensure_norm_stats(dc, episodes)
         if done:
             print(done, flush=True)
     if jax.process_count() > 1:
@@ -113,7 +115,7 @@ def _loader_data(config: TrainConfig, model_config) -> Data:
                 val.append(next(it))
             except StopIteration:
                 break
-    stats = json.loads(cdata.pipeline.norm_stats_path(dc).read_text())
+    stats = json.loads(pipeline.norm_stats_path(dc).read_text())
     return Data(train, val, extra={"norm_stats": stats, "report": episodes.report.summary()})
 
 
@@ -234,18 +236,25 @@ def train(config: TrainConfig, data: Data | None = None, devices=None) -> list[d
     return rows
 
 
-def load_params(config: TrainConfig, step: int | None = None, ema: bool = True):
-    """(graphdef, params) of a checkpoint of `config` (latest step by default; EMA if kept)."""
+def load_checkpoint(config: TrainConfig, step: int | None = None, ema: bool = True):
+    """(graphdef, params, extra, step) of a checkpoint of `config` (latest step by default; the
+    EMA params if the run kept them and `ema`); extra: the JSON kept with it (norm stats, ...)."""
     model_config = config.model_config()
     tx = make_optimizer(config)
     graphdef, abstract = abstract_state(config, model_config, tx)
     ckpt = Checkpointer(Path(config.checkpoint_dir).resolve(), config.keep_checkpoints)
     step = ckpt.latest_step() if step is None else step
     if step is None:
+        ckpt.close()
         raise FileNotFoundError(f"no checkpoint in {config.checkpoint_dir}")
-    state, _, _ = ckpt.restore(step, abstract)
+    state, _, extra = ckpt.restore(step, abstract)
     ckpt.close()
-    return graphdef, (state.ema if ema and state.ema is not None else state.params)
+    return graphdef, (state.ema if ema and state.ema is not None else state.params), extra, int(step)
 
 
-__all__ = ["Data", "STEP_KEYS", "load_params", "make_data", "plot_losses", "train"]
+def load_params(config: TrainConfig, step: int | None = None, ema: bool = True):
+    """(graphdef, params) of a checkpoint of `config` (`load_checkpoint` without the rest)."""
+    return load_checkpoint(config, step, ema)[:2]
+
+
+__all__ = ["Data", "STEP_KEYS", "load_checkpoint", "load_params", "make_data", "plot_losses", "train"]

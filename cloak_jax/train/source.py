@@ -18,11 +18,28 @@ from __future__ import annotations
 import numpy as np
 
 from cloak_jax import raster, robots
+from cloak_jax.data import normalization as nrm
 from cloak_jax.letterbox import letterbox_band, letterbox_intrinsics
 from cloak_jax.model.tokenizer import ByteTokenizer, PromptTokenizer
 from cloak_jax.raster.render import perturb
 
 PROMPTS = ("pick up the red cube", "put the marker in the cup", "open the drawer", "stack the blocks")
+
+
+TOY_ARM_RANGE = 0.3  # rad: the toy's arm joints swing at most this far from home
+
+
+def toy_norm_stats(embodiment: str = "franka_robotiq") -> nrm.NormStats:
+    """The toy source's normalization as openpi-style statistics (kept in its checkpoints, so a
+    toy run deploys like any other): arm joint j maps home_j -+ 0.3 rad to -1 / 1, gripper g
+    [0, 1] to [-1, 1]. These are the toy's defining ranges, not statistics of its frames (mean
+    and std are the ranges' centre and half-width)."""
+    emb = robots.load(embodiment)
+    home = np.asarray(emb.arm_home(), np.float32)
+    lo = np.concatenate([home - TOY_ARM_RANGE, [0.0]]).astype(np.float32)
+    hi = np.concatenate([home + TOY_ARM_RANGE, [1.0]]).astype(np.float32)
+    s = nrm.Stats(mean=(lo + hi) / 2, std=(hi - lo) / 2, q01=lo, q99=hi)
+    return {"state": s, "actions": s}
 
 
 def toy_frames(n_episodes: int, n_frames: int, *, horizon: int = 16, max_token_len: int = 96,
@@ -41,7 +58,7 @@ def toy_frames(n_episodes: int, n_frames: int, *, horizon: int = 16, max_token_l
     t = np.linspace(0.0, 1.0, n_frames)
     cols: dict[str, list] = {k: [] for k in ("qpos_src", "T_ee_cam", "episode_index", "frame_index", "prompt")}
     for e in range(n_episodes):
-        amp, phase = rs.uniform(-0.3, 0.3, na), rs.uniform(0, 2 * np.pi, na)
+        amp, phase = rs.uniform(-TOY_ARM_RANGE, TOY_ARM_RANGE, na), rs.uniform(0, 2 * np.pi, na)
         arm = home + amp * np.sin(2 * np.pi * t[:, None] + phase)  # [f, na] rad
         g = np.clip(1.5 * t - 0.25 + rs.uniform(-0.2, 0.2), 0.0, 1.0)  # closes along the episode
         cols["qpos_src"].append(np.concatenate([arm, g[:, None]], 1))
@@ -53,8 +70,7 @@ def toy_frames(n_episodes: int, n_frames: int, *, horizon: int = 16, max_token_l
     q = np.concatenate(cols["qpos_src"]).astype(np.float32)
     T = np.concatenate(cols["T_ee_cam"]).astype(np.float32)
     ep, fr = np.concatenate(cols["episode_index"]), np.concatenate(cols["frame_index"])
-    # state normalized to ~[-1, 1]: arm offsets from home / 0.3 rad, gripper 2g - 1
-    state = np.concatenate([(q[:, :na] - home) / 0.3, 2 * q[:, na:] - 1], 1).astype(np.float32)
+    state = nrm.normalize(q, toy_norm_stats(embodiment)["state"])  # [-1, 1]: `toy_norm_stats`
     # action chunk = the next `horizon` states of the same episode, clamped at its end
     idx = np.arange(len(q))[:, None] + np.arange(1, horizon + 1)[None]
     last = (ep * n_frames + n_frames - 1)[:, None]

@@ -112,10 +112,12 @@ def abstract_state(config: TrainConfig, model_config: ModelConfig, tx) -> tuple[
     return graphdef, jax.eval_shape(build, params)
 
 
-def model_batch(model_config: ModelConfig, batch: dict, wm: WristMasks, image_key: jax.Array | None = None) -> Batch:
-    """The model's `Batch` from a data batch and its wrist masks (images -> float [-1, 1]);
-    with `image_key`, openpi's image augmentation of the cameras (`augment.augment_images`:
-    the wrist gets colour jitter only, so it stays aligned with its patch mask)."""
+def model_observation(model_config: ModelConfig, batch: dict, wm: WristMasks,
+                      image_key: jax.Array | None = None) -> Observation:
+    """The model's `Observation` from a batch's exterior image and tokens and the wrist masks
+    (images -> float [-1, 1]); with `image_key`, openpi's image augmentation of the cameras
+    (`augment.augment_images`: the wrist gets colour jitter only, so it stays aligned with its
+    patch mask). Training, validation and deployment (`cloak_jax.policy`) all build it here."""
     to_float = lambda x: x.astype(jnp.float32) / 127.5 - 1.0  # noqa: E731  uint8 -> [-1, 1]
     b = batch["tokens"].shape[0]
     n = model_config.vit.num_patches
@@ -123,10 +125,15 @@ def model_batch(model_config: ModelConfig, batch: dict, wm: WristMasks, image_ke
     if image_key is not None:
         images = augment_images(image_key, {c: images[c] for c in model_config.cameras}, geometric=("exterior",))
     patch_masks = {"wrist": wm.patch_mask, "exterior": jnp.zeros((b, n), bool)}
-    obs = Observation(images={c: images[c] for c in model_config.cameras},
-                      patch_masks={c: patch_masks[c] for c in model_config.cameras},
-                      tokens=batch["tokens"], token_mask=batch["token_mask"])
-    return Batch(observation=obs, actions=fit_actions(model_config, batch["actions"]))
+    return Observation(images={c: images[c] for c in model_config.cameras},
+                       patch_masks={c: patch_masks[c] for c in model_config.cameras},
+                       tokens=batch["tokens"], token_mask=batch["token_mask"])
+
+
+def model_batch(model_config: ModelConfig, batch: dict, wm: WristMasks, image_key: jax.Array | None = None) -> Batch:
+    """The model's `Batch`: `model_observation` and the batch's actions fitted to the model."""
+    return Batch(observation=model_observation(model_config, batch, wm, image_key),
+                 actions=fit_actions(model_config, batch["actions"]))
 
 
 def fit_actions(model_config: ModelConfig, actions: jax.Array) -> jax.Array:
