@@ -20,7 +20,10 @@ step on the target robot:
   4. actions  `retarget.src2trg`: the chunk's source tip poses -> target joint targets, chained
               from the target's current qpos
 
-When the target is the source itself (and on its base) steps 1 and 4 are the identity.
+When the target is the source itself (and on its base) steps 1 and 4 are the identity. A target
+on another arm needs its mounting (`T_src_trg`, e.g. `retarget.mount_at_home`). The `overlap`
+variant deploys like the others, with the deployed robot's own mask only (validation on the source
+added the known targets' T(g), a training-time construction).
 
   obs     "wrist"    uint8 [h, w, 3]    the target's wrist image, any wide size (w >= h)
           "exterior" uint8 [h', w', 3]  one exterior camera
@@ -30,7 +33,9 @@ When the target is the source itself (and on its base) steps 1 and 4 are the ide
   output  `PolicyOutput` (numpy): `actions` [H, nq_t] target qpos targets, `arm` [H, na_t],
           `gripper` [H] the target's g, `source_actions` [H, na_s + 1], `source_state`
           [na_s + 1], `q_src` [nq_s], `wrist` [S, S, 3] uint8 (letterboxed, what the model saw),
-          `wrist_mask` [S, S] bool, `patch_mask` [n] bool (True = never attended)
+          `wrist_mask` [S, S] bool, `patch_mask` [n] bool (True = never attended),
+          `state_tip_err` (m) and `chunk_tip_err` [H] (m): how far retargeting left the tips (check
+          them before executing: a chunk that jumps far between steps can leave the chained IK behind)
 
 Jitted pieces: the rasterizer (per image size), letterboxing, the sampler (`jax.jit` over
 params, key and observation) and the retargeting solvers; the host code between them only
@@ -52,7 +57,7 @@ from jaxtyping import Array, Bool, Float, UInt8
 
 from cloak_jax import augment, raster, retarget, robots
 from cloak_jax.data import normalization as nrm
-from cloak_jax.letterbox import letterbox, letterbox_band, letterbox_intrinsics
+from cloak_jax.letterbox import letterbox, letterbox_band, letterbox_geometry, letterbox_intrinsics
 from cloak_jax.model.tokenizer import PromptTokenizer, text_tokenizer
 from cloak_jax.robots import Embodiment
 from cloak_jax.train.checkpoint import run_config
@@ -78,6 +83,8 @@ class PolicyOutput:
     wrist: np.ndarray  # [S, S, 3] uint8 letterboxed wrist image
     wrist_mask: np.ndarray  # [S, S] bool rendered target mask (construction step)
     patch_mask: np.ndarray  # [n] bool, True = masked wrist patch
+    state_tip_err: float  # m, worst tip of the source state against the target's tips (0 on the source)
+    chunk_tip_err: np.ndarray  # [H] m, worst tip of each target action against the chunk's source tips
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
@@ -125,9 +132,11 @@ class Policy:
         self.stats = norm_stats
         self.n_state = len(np.asarray(norm_stats["state"].q01))
         na_s = len(self.source.arm_joints)
-        if self.n_state != na_s + 1 or len(np.asarray(norm_stats["actions"].q01)) != na_s + 1:
-            raise ValueError(f"norm stats have {self.n_state} state dims; source {self.source.name!r} needs "
-                             f"{na_s} arm joints + the gripper g = {na_s + 1}")
+        for k in ("state", "actions"):
+            d = len(np.asarray(norm_stats[k].q01))
+            if d != na_s + 1:
+                raise ValueError(f"norm stats of {k!r} have {d} dims; source {self.source.name!r} needs {na_s} arm "
+                                 f"joints + the gripper g = {na_s + 1}: use the statistics the run trained with")
         spec = tokenizer or config.tokenizer
         if spec != "byte" and not Path(spec).is_file():
             raise FileNotFoundError(f"the run's tokenizer {spec} is not a file here (relative paths are read from "
@@ -138,14 +147,19 @@ class Policy:
         self.K = None if K is None else np.asarray(K, np.float64)
         self.T_src_trg = None if T_src_trg is None else np.asarray(T_src_trg, np.float64)
         self.same = self.target.name == self.source.name and T_src_trg is None
+        if T_src_trg is None and tuple(self.target.arm_joints) != tuple(self.source.arm_joints):
+            raise ValueError(f"target {self.target.name!r} is another arm than the source's "
+                             f"({self.source.name!r}): give its base pose in the source's base frame, e.g. "
+                             f"T_src_trg=cloak_jax.retarget.mount_at_home(source, target)")
         self.options = dict(retarget_options or {})
         unknown = set(self.options) - {"grip", "wrist", "fingers", "chain"}
         if unknown:
             raise ValueError(f"retarget_options {sorted(unknown)} unknown; use grip, wrist, fingers, chain")
+        retarget.check_options(**{k: v for k, v in self.options.items() if k != "chain"})
         self._sides = (retarget.side(self.source), retarget.side(self.target))  # two tips each, or a clear error
         self.renderer = None if self.variant == "nomask" else raster.mask_renderer(self.target)
         self.params = params
-        steps = int(num_steps or self.model_config.num_sample_steps)
+        steps = int(self.model_config.num_sample_steps if num_steps is None else num_steps)
         if steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {steps}")
         self.num_steps = steps
@@ -162,8 +176,10 @@ class Policy:
         graphdef, params, extra, _ = load_checkpoint(config, step, ema)
         if "norm_stats" not in extra:
             raise ValueError(f"the checkpoint in {run_dir} keeps no normalization statistics (written before they "
-                             "were kept with checkpoints); pass them: Policy(config, graphdef, params, "
-                             "cloak_jax.data.normalization.load_norm_stats(path), target)")
+                             "were kept with checkpoints); pass them: config = cloak_jax.train.run_config(run_dir); "
+                             "graphdef, params, _, _ = cloak_jax.train.load_checkpoint(config); Policy(config, "
+                             "graphdef, params, stats, target) with stats = cloak_jax.data.load_norm_stats(the "
+                             "dataset's norm_stats.json), or cloak_jax.train.source.toy_norm_stats() for a toy run")
         stats = nrm.stats_from_json(extra["norm_stats"], f"{run_dir} checkpoint norm_stats")
         return cls(config, graphdef, params, stats, target, **kwargs)
 
@@ -198,10 +214,11 @@ class Policy:
     def wrist_masks(self, wrist: UInt8[Array, "h w 3"], q_trg: Float[Array, " nq_t"]) -> WristMasks:
         """Step 2: the letterboxed wrist image and the target's construction mask ([1, ...] each)."""
         h, w = wrist.shape[:2]
-        if w < h:
-            raise ValueError(f"wrist image is {h} x {w} (taller than wide); letterboxing pads rows only: "
-                             "rotate or crop it to a wide image")
         S = self.size
+        if w < h or letterbox_geometry(h, w, S, S).resized_hw[1] != S:
+            raise ValueError(f"wrist image is {h} x {w}: letterboxing it to {S} x {S} would pad columns, and the "
+                             f"patch vote knows padded rows only; use a wide image (e.g. resize to 180 x 320, "
+                             f"DROID's, with K for that size)")
         image = _letterbox(jnp.asarray(wrist), S)[None]
         if self.renderer is None:
             none = jnp.zeros((1, S, S), bool)
@@ -252,12 +269,19 @@ class Policy:
         else:
             q_chunk = np.asarray(retarget.src2trg(self.source, self.target, q_src_chunk[None], q_trg[None],
                                                   T_src_trg=self.T_src_trg, **self.options)[0], np.float64)
+        if self.same:
+            state_err, chunk_err = 0.0, np.zeros(len(q_chunk))
+        else:  # retargeting's best effort, reported (a chunk that jumps far can leave the IK behind)
+            r_s = retarget.tip_residuals(self.source, q_src, self.target, q_trg, T_a_b=self.T_src_trg)
+            r_c = retarget.tip_residuals(self.source, q_src_chunk, self.target, q_chunk, T_a_b=self.T_src_trg)
+            state_err, chunk_err = float(np.max(r_s.pos)), np.asarray(np.max(r_c.pos, axis=-1), np.float64)
         g_t = np.asarray(jax.vmap(functools.partial(retarget.g_of_q, self._sides[1]))(
             jnp.asarray(q_chunk, jnp.float32)))
         self._q_src_prev, self._calls = q_src, self._calls + 1
         return PolicyOutput(actions=q_chunk, arm=q_chunk[:, np.asarray(self.target.arm_qadr)], gripper=g_t,
                             source_actions=a_src, source_state=state, q_src=q_src, wrist=np.asarray(wm.wrist[0]),
-                            wrist_mask=np.asarray(wm.mask[0]), patch_mask=np.asarray(wm.patch_mask[0]))
+                            wrist_mask=np.asarray(wm.mask[0]), patch_mask=np.asarray(wm.patch_mask[0]),
+                            state_tip_err=state_err, chunk_tip_err=chunk_err)
 
 
 __all__ = ["OBS_KEYS", "Policy", "PolicyOutput"]

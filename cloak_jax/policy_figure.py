@@ -5,7 +5,10 @@ target's wrist view with MuJoCo at its current qpos, runs `Policy.infer`, execut
 last step as the next state (kinematically: the robot reaches its joint targets), and repeats.
 The figure shows, per step, the letterboxed wrist image the model saw with its masked patches
 tinted (never attended) and the target mask's outline. Returned: per-step tip residuals of the
-state (trg2src) and the chunk (src2trg), masked patches and wall time per call.
+state (trg2src) and the chunk (src2trg), masked patches and wall time per call. An untrained
+or briefly trained model's chunks jump far between steps (the quickstart's 30-step debug run: up
+to ~1.5 rad per joint), which the chained IK cannot always follow: large chunk residuals here
+reflect those chunks; a trained policy's are smooth.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cloak_jax import mj_render, retarget
+from cloak_jax import mj_render
 from cloak_jax.raster import overlay
 
 
@@ -29,12 +32,13 @@ def _patch_tint(image: np.ndarray, patch_mask: np.ndarray, patch: int) -> np.nda
 
 
 def deploy_figure(run_dir: str | Path, path: str | Path, target: str = "franka_umi", steps: int = 3,
-                  prompt: str = "put the red block on the plate", seed: int = 0) -> dict:
-    """Write the demo figure (PNG) to `path`; return its measurements (module docstring)."""
+                  prompt: str = "put the red block on the plate", **policy_kwargs) -> dict:
+    """Write the demo figure (PNG) to `path`; return its measurements (module docstring).
+    policy_kwargs go to `Policy.load` (seed, T_src_trg for another arm, T_ee_cam, ...)."""
     from cloak_jax.policy import Policy
 
-    policy = Policy.load(run_dir, target, seed=seed)
-    src, trg = policy.source, policy.target
+    policy = Policy.load(run_dir, target, **policy_kwargs)
+    trg = policy.target
     q = np.asarray(trg.qpos(trg.arm_home(), 0.0), np.float64)
     exterior = np.zeros((180, 320, 3), np.uint8)  # this demo has no exterior camera: a blank frame
     cells, rows = [], []
@@ -43,12 +47,9 @@ def deploy_figure(run_dir: str | Path, path: str | Path, target: str = "franka_u
         t0 = time.perf_counter()
         out = policy.infer({"wrist": wrist, "exterior": exterior, "qpos": q, "prompt": prompt})
         dt = time.perf_counter() - t0
-        r_state = retarget.tip_residuals(src, out.q_src, trg, q)
-        chunk = np.asarray(src.qpos(out.source_actions[:, :-1], out.source_actions[:, -1]))
-        r_chunk = retarget.tip_residuals(src, chunk, trg, out.actions, T_a_b=policy.T_src_trg)
         rows.append({"step": k, "seconds": round(dt, 3), "masked_patches": int(out.patch_mask.sum()),
-                     "state_tip_err_mm_max": round(1e3 * float(np.max(r_state.pos)), 3),
-                     "chunk_tip_err_mm_max": round(1e3 * float(np.max(r_chunk.pos)), 3),
+                     "state_tip_err_mm_max": round(1e3 * out.state_tip_err, 3),
+                     "chunk_tip_err_mm_max": round(1e3 * float(np.max(out.chunk_tip_err)), 3),
                      "gripper": [round(float(g), 3) for g in out.gripper]})
         cell = overlay(_patch_tint(out.wrist, out.patch_mask, policy.patch), out.wrist_mask, alpha=0.0)
         cv2.putText(cell, f"step {k}: {rows[-1]['masked_patches']} patches masked", (4, 14),

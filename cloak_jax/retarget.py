@@ -62,7 +62,7 @@ from cloak_jax import ik
 from cloak_jax.robots import Embodiment
 
 __all__ = ["Weights", "SRC2TRG", "TRG2SRC", "src2trg", "trg2src", "tip_residuals", "TipResiduals", "plan",
-           "mount_at_home"]
+           "mount_at_home", "check_options"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -362,7 +362,8 @@ def mount_at_home(source: Embodiment, target: Embodiment, q_src=None, q_trg=None
     return T
 
 
-def _options(grip: str, wrist: str, fingers: str) -> None:
+def check_options(grip: str = "width", wrist: str = "matched", fingers: str = "set") -> None:
+    """Raise ValueError naming the choices unless grip / wrist / fingers are valid options."""
     if fingers not in ("set", "free"):
         raise ValueError(f"fingers must be 'set' (fingers from g, arm-only IK) or 'free' (fingers solved, then overwritten), got {fingers!r}")
     if grip not in ("width", "g"):
@@ -401,7 +402,7 @@ def src2trg(
     another arm needs its mounting, e.g. `mount_at_home`).
     """
     _common(source, target)
-    _options(grip, wrist, fingers)
+    check_options(grip, wrist, fingers)
     qs = _check(source, q_src_chunk, "src2trg q_src_chunk", "[*b, H, ")
     qt = _check(target, q_trg_now, "src2trg q_trg_now", "[*b, ")
     if qs.ndim < 2:
@@ -436,7 +437,7 @@ def trg2src(
     """The source qpos whose tips sit at the target's tips (the policy's state input).
     T_src_trg: the target's base pose in the source's base frame, as for `src2trg`."""
     _common(source, target)
-    _options(grip, wrist, fingers)
+    check_options(grip, wrist, fingers)
     qt = _check(target, q_trg, "trg2src q_trg", "[*b, ")
     qs = _check(source, q_src_prev, "trg2src q_src_prev", "[*b, ")
     if qs.shape[:-1] != qt.shape[:-1]:

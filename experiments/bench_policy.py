@@ -75,6 +75,8 @@ def main(argv=None) -> None:
              "wrist mask (render + vote)": lambda: policy.wrist_masks(obs["wrist"], q).patch_mask,
              "src2trg (chunk)": s2t,
              "infer (whole step)": lambda: policy.infer(obs).actions}
+    if policy.same:  # on the source itself infer retargets nothing
+        del parts["trg2src (state)"], parts["src2trg (chunk)"]
     ms = {k: _median_ms(f, args.iters) for k, f in parts.items()}
     ms["sampler (infer - parts)"] = ms["infer (whole step)"] - sum(v for k, v in ms.items() if k != "infer (whole step)")
     dev = jax.devices()[0]

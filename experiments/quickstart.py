@@ -26,7 +26,8 @@ Stages (each writes into the output folder):
   8. deploy      - that run loaded as a `cloak_jax.policy.Policy` on the unseen UMI gripper, three
                    closed-loop steps in a kinematic replay (MuJoCo wrist view -> trg2src -> UMI
                    mask -> sampled chunk -> src2trg -> executed): ``deploy.png`` (what the model
-                   saw, masked patches dark), tip residuals in ``summary.json``.
+                   saw, masked patches dark), tip residuals in ``summary.json`` (the 30-step
+                   debug model's chunks jump far between steps, so its chunk residuals are large).
 
 Runtime: ~9 min on the project's 2-core CPU while shared with other jobs (most of it compiling: the
 calibration solver, the rasterizer per embodiment, the train step).

@@ -131,12 +131,16 @@ def test_on_a_target_it_masks_the_target_at_its_calibration_and_retargets_throug
     # state: the source's tips at the target's; actions: the target's tips at the chunk's
     r = retarget.tip_residuals(src, out.q_src, umi, q)
     assert float(np.max(r.pos)) < 2e-3, r.pos
-    # the chunk: src2trg from the target's current qpos (its accuracy: tests/test_retarget.py)
+    np.testing.assert_allclose(out.state_tip_err, float(np.max(r.pos)), rtol=1e-5)
+    # the chunk: src2trg chained from the target's current qpos (not from the source's state; the
+    # solver's accuracy on smooth chunks: tests/test_retarget.py; this model's chunks jump ~0.3 rad)
     chunk = np.asarray(src.qpos(out.source_actions[:, :7], out.source_actions[:, 7]))
     np.testing.assert_allclose(out.actions, np.asarray(retarget.src2trg(src, umi, chunk[None], q[None])[0]), atol=1e-6)
+    r = retarget.tip_residuals(src, chunk, umi, out.actions)
+    assert float(np.median(r.pos)) < 1e-2, r.pos
+    np.testing.assert_allclose(out.chunk_tip_err, np.max(r.pos, axis=-1), rtol=1e-5)
     lo, hi = umi.arm_range[:, 0], umi.arm_range[:, 1]
     assert np.all((out.arm >= lo - 1e-6) & (out.arm <= hi + 1e-6))
-    assert np.all((out.gripper >= 0) & (out.gripper <= 1))
     np.testing.assert_array_equal(out.arm, out.actions[:, :7])
     # the next step warm-starts trg2src from this one's source qpos
     assert np.array_equal(pol._q_src_prev, out.q_src)
@@ -153,7 +157,8 @@ def test_bad_observations_and_options_are_named(run_dir):
              (dict(good, qpos=good["qpos"][:8]), "nq = 13"),
              (dict(good, qpos=np.full(13, np.nan)), "NaN"),
              (dict(good, prompt="  "), "non-empty string"),
-             (dict(good, wrist=np.transpose(good["wrist"], (1, 0, 2)).copy()), "taller than wide")]
+             (dict(good, wrist=np.transpose(good["wrist"], (1, 0, 2)).copy()), "would pad columns"),
+             (dict(good, wrist=np.zeros((180, 330, 3), np.uint8)), "would pad columns")]
     for obs, msg in cases:
         with pytest.raises(ValueError, match=msg):
             pol.infer(obs)
@@ -161,5 +166,18 @@ def test_bad_observations_and_options_are_named(run_dir):
         Policy.load(path, "franka_umi", retarget_options={"wirst": "initial"})
     with pytest.raises(ValueError, match="not a rigid transform"):
         Policy.load(path, "franka_umi", T_ee_cam=np.eye(4) * 2)
+    with pytest.raises(ValueError, match="grip must be"):
+        Policy.load(path, "franka_umi", retarget_options={"grip": "jaw"})
     with pytest.raises(FileNotFoundError, match="run.json"):
         Policy.load(path / "nothing", "franka_umi")
+    if _loads("yam"):  # another arm needs its base pose
+        with pytest.raises(ValueError, match="mount_at_home"):
+            Policy.load(path, "yam")
+
+
+def _loads(name):
+    try:
+        robots.load(name)
+        return True
+    except robots.MissingAssetWheel:
+        return False
