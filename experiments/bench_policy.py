@@ -6,8 +6,8 @@
 The policy is built from randomly initialized parameters of `--model` (the timing does not
 depend on trained values), the toy normalization and byte tokens. Timed after one warm-up call
 (compiles reported apart): trg2src (state), the target's wrist mask (render + vote), src2trg (the
-chunk), and the whole `infer` (these plus tokenizing, letterboxing and the sampler); the sampler
-alone is infer minus the three parts. Each figure is the median over `--iters` calls.
+chunk), and the whole `infer`; "rest" = infer minus those parts: the sampler, letterboxing,
+tokenizing and the two tip-residual checks. Each figure is the median over `--iters` calls.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ def main(argv=None) -> None:
     if policy.same:  # on the source itself infer retargets nothing
         del parts["trg2src (state)"], parts["src2trg (chunk)"]
     ms = {k: _median_ms(f, args.iters) for k, f in parts.items()}
-    ms["sampler (infer - parts)"] = ms["infer (whole step)"] - sum(v for k, v in ms.items() if k != "infer (whole step)")
+    ms["rest (infer - parts)"] = ms["infer (whole step)"] - sum(v for k, v in ms.items() if k != "infer (whole step)")
     dev = jax.devices()[0]
     mc = config.model_config()
     print(f"jax {jax.__version__} | {dev.platform} | {getattr(dev, 'device_kind', '')} | model {args.model} "
