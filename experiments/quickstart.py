@@ -29,8 +29,8 @@ Stages (each writes into the output folder):
                    saw, masked patches dark), tip residuals in ``summary.json`` (the 30-step
                    debug model's chunks jump far between steps, so its chunk residuals are large).
 
-Runtime: ~9 min on the project's 2-core CPU while shared with other jobs (most of it compiling: the
-calibration solver, the rasterizer per embodiment, the train step).
+Runtime: ~9-13 min on the project's 2-core CPU (most of it compiling: the calibration solver, the
+rasterizer per embodiment, the train step, the deployed policy's first call).
 """
 
 from __future__ import annotations
