@@ -29,7 +29,7 @@ Stages (each writes into the output folder):
                    saw, masked patches dark), tip residuals in ``summary.json`` (the 30-step
                    debug model's chunks jump far between steps, so its chunk residuals are large).
 
-Runtime: ~9-13 min on the project's 2-core CPU (most of it compiling: the calibration solver, the
+Runtime: ~9-14 min on the project's 2-core CPU (most of it compiling: the calibration solver, the
 rasterizer per embodiment, the train step, the deployed policy's first call).
 """
 
