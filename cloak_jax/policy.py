@@ -92,6 +92,13 @@ def _letterbox(image: UInt8[Array, "h w 3"], size: int) -> UInt8[Array, "size si
     return letterbox(image, size, size)
 
 
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _band_vote(m: Bool[Array, "1 S S"], band: Bool[Array, "S S"], patch: int, pad_rows: tuple[int, int]):
+    """The mask cut to the image band and its patch vote over image pixels."""
+    m = m & band
+    return m, augment.patch_mask(m, patch, pad_rows=pad_rows)
+
+
 def _as_embodiment(e: Embodiment | str) -> Embodiment:
     return robots.load(e) if isinstance(e, str) else e
 
@@ -165,6 +172,7 @@ class Policy:
         self.num_steps = steps
         self._sample = jax.jit(lambda p, rng, obs: nnx.merge(graphdef, p).sample_actions(rng, obs, steps))
         self.seed = int(seed)
+        self._frames: dict = {}
         self.reset()
 
     @classmethod
@@ -223,13 +231,20 @@ class Policy:
         if self.renderer is None:
             none = jnp.zeros((1, S, S), bool)
             return WristMasks(image, none, none, augment.patch_mask(none, self.patch))
-        K = self.target.wrist_camera.K(h, w) if self.K is None else self.K
-        K_lb = np.asarray(letterbox_intrinsics(K, h, w, S, S), np.float32)
+        K_lb, band, pad_rows = self._frame(h, w)
         m = self.renderer.render(jnp.asarray(q_trg, jnp.float32)[None], self.T_ee_cam[None], K_lb[None], S, S,
                                  self.config.mask_dilate_px)
-        m = m & letterbox_band(h, w, S, S)
-        pm = augment.patch_mask(m, self.patch, pad_rows=augment.letterbox_pad_rows((h, w), (S, S)))
+        m, pm = _band_vote(m, band, self.patch, pad_rows)
         return WristMasks(image, m, m, pm)
+
+    def _frame(self, h: int, w: int):
+        """(letterboxed K [3, 3], image band [S, S], padding rows) of an h x w wrist image, once per size."""
+        if (h, w) not in self._frames:
+            S = self.size
+            K = self.target.wrist_camera.K(h, w) if self.K is None else self.K
+            self._frames[(h, w)] = (np.asarray(letterbox_intrinsics(K, h, w, S, S), np.float32),
+                                    np.asarray(letterbox_band(h, w, S, S)), augment.letterbox_pad_rows((h, w), (S, S)))
+        return self._frames[(h, w)]
 
     def _state(self, q_src: np.ndarray) -> np.ndarray:
         g = float(retarget.g_of_q(self._sides[0], jnp.asarray(q_src, jnp.float32)))
