@@ -36,6 +36,18 @@ import pytest
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+# XLA's CPU backend at -O0 for the tests (LLVM code generation is most of what the suite spends;
+# see docs/test_times.md, "The suite at -O0"). The level is LLVM's: it changes how fast the compiled
+# code runs, not the operations it computes (XLA CPU keeps fast-math off at every level), and no
+# test's tolerance changed for it. Subprocesses that tests start inherit it through XLA_FLAGS.
+# CLOAK_TEST_XLA_OPT=default runs the suite at XLA's own level (what users run), 1-3 at that level.
+OPT_ENV = "CLOAK_TEST_XLA_OPT"
+_opt = os.environ.get(OPT_ENV, "0")
+if _opt not in ("0", "1", "2", "3", "default"):
+    raise RuntimeError(f"{OPT_ENV}={_opt!r}: expected 0, 1, 2, 3 or default")
+if _opt != "default" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_backend_optimization_level={_opt}").strip()
+
 import cloak_jax  # noqa: E402,F401  (sets XLA_FLAGS before jax starts)
 
 CACHE_ENV = "CLOAK_TEST_XLA_CACHE"
@@ -53,15 +65,27 @@ COMPILE_EVENTS = (
 # (longest first is near-optimal for two workers). xdist hands out whole files in collection order
 # only with `--dist loadfile --no-loadscope-reorder`; by default it starts with the files that
 # have the MOST tests, which puts these few-test heavy files last. Other files keep their order.
-# Order: the CI run of fe37dea (docs/benchmarks.md "Test suite time"), each file's wall seconds
-# summed over its tests, largest first (calibration ~800 s after its solves share one compile).
+# Order: each file's wall seconds summed over its tests in the quiet -O0 run of session 13
+# (docs/test_times.md, "The suite at -O0"), largest first (the rest are under 15 s each). Handed
+# out longest first, that run's files split 904 / 904 s over two workers; its actual order (the
+# six files of session 12's list first) gave 964 / 844 s.
 HEAVY_FILES = (
-    "tests/test_calibration.py",
-    "tests/train/test_masks.py",
-    "tests/train/test_sharding.py",
-    "tests/train/test_resume.py",
-    "tests/test_ik.py",
-    "tests/model/test_learns.py",
+    "tests/test_calibration.py",  # 238 s
+    "tests/test_policy.py",  # 220 s
+    "tests/test_raster.py",  # 201 s
+    "tests/train/test_masks.py",  # 159 s
+    "tests/test_retarget.py",  # 147 s
+    "tests/test_ik.py",  # 118 s
+    "tests/test_kinematics.py",  # 108 s
+    "tests/model/test_learns.py",  # 107 s
+    "tests/train/test_sharding.py",  # 97 s
+    "tests/sim/test_oracle.py",  # 82 s
+    "tests/train/test_resume.py",  # 73 s
+    "tests/model/test_masking.py",  # 22 s
+    "tests/train/test_config.py",  # 18 s
+    "tests/serving/test_real_policy.py",  # 18 s
+    "tests/test_lie.py",  # 17 s
+    "tests/test_augment.py",  # 17 s
 )
 
 _compile_s = [0.0]  # this process's running total of compile seconds
