@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -112,9 +113,34 @@ def read_run(path: str | Path) -> RunSpec:
 def _manager(path: Path):
     import orbax.checkpoint as ocp
 
-    options = ocp.CheckpointManagerOptions(create=False, read_only=True)
-    return ocp.CheckpointManager(path, options=options, item_names=CHECKPOINT_ITEMS, item_handlers={
-        "state": ocp.PyTreeCheckpointHandler(), "extra": ocp.JsonCheckpointHandler()})
+    # save_interval_steps=0 and a handler for every item: orbax logs a warning otherwise (read-only
+    # managers reset the interval; an item found without a handler), which a newcomer reads as trouble.
+    # It also logs "Given directory is read only" for every read-only manager: that one message
+    # (and only it) is dropped while the manager is built.
+    options = ocp.CheckpointManagerOptions(create=False, read_only=True, save_interval_steps=0)
+    handlers = {"state": ocp.PyTreeCheckpointHandler(), "data": ocp.JsonCheckpointHandler(),
+                "extra": ocp.JsonCheckpointHandler()}
+    quiet = _DropMessage(_READ_ONLY_MESSAGE)
+    logger = logging.getLogger("absl")
+    logger.addFilter(quiet)
+    try:
+        return ocp.CheckpointManager(path, options=options, item_names=CHECKPOINT_ITEMS, item_handlers=handlers)
+    finally:
+        logger.removeFilter(quiet)
+
+
+_READ_ONLY_MESSAGE = "Given directory is read only=%s"  # orbax's format string (checkpoint_manager.py)
+
+
+class _DropMessage(logging.Filter):
+    """Drops the log records made from exactly one format string."""
+
+    def __init__(self, msg: str):
+        super().__init__()
+        self.msg = msg
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.msg != self.msg
 
 
 def load_checkpoint(run: RunSpec | str | Path, step: int | None = None, ema: bool = True):

@@ -37,13 +37,12 @@ Stages (each writes into the output folder):
 ``summary.json`` holds each stage's figures, its wall time (``stage_seconds``, written after
 every stage) and the machine's CPU count and load at the start and the end.
 
-Runtime: about 9-14 min on a 2-core CPU with little else running (earlier runs: 7:38 before the
-deploy stage, which adds ~1.5 min), most of it XLA compiling (the calibration solver, the rasterizer per
-embodiment, the retargeting solves, the train step, the deployed policy's first call); every
-stage over ~10 s shows a progress bar or says what it is doing. Measured 2026-12-17 on the
-project's 2-core machine shared with other jobs (1-min load 19.7 at the start, 6-10 during):
-36:48 wall, 18 min of CPU; per stage (``stage_seconds``): embodiments 19 s, masks 346 s,
-calibration 627 s, augment 81 s, retarget 350 s, data 16 s, train 516 s, deploy 228 s.
+Runtime: 7:58 wall on the project's 2-core CPU with nothing else running (2026-12-17, load 0.37
+at the start; per stage, ``stage_seconds``: embodiments 5 s, masks 69 s, calibration 84 s,
+augment 16 s, retarget 75 s, data 11 s, train 121 s, deploy 87 s), most of it XLA compiling (the
+calibration solver, the rasterizer per embodiment, the retargeting solves, the train step, the
+deployed policy's first call); every stage over ~10 s shows a progress bar or says what it is
+doing. On a loaded machine several times longer (36:48 at load 6-20).
 """
 
 from __future__ import annotations

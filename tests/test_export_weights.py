@@ -70,3 +70,12 @@ def test_export_refuses_what_it_cannot_do(run_dir, tmp_path):
         runs.load_checkpoint(out, step=5)
     with pytest.raises(ValueError, match="EMA params only"):
         runs.load_checkpoint(out, ema=False)
+
+
+def test_loading_a_checkpoint_logs_no_warning(run_dir, caplog):
+    """orbax's read-only manager warns on every load unless told otherwise (a newcomer reads it as trouble)."""
+    import logging
+
+    with caplog.at_level(logging.WARNING):
+        runs.load_checkpoint(run_dir)
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING], [r.getMessage() for r in caplog.records]
