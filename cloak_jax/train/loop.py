@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -199,6 +200,9 @@ def train(config: TrainConfig, data: Data | None = None, devices=None) -> list[d
             with open(metrics_path, "a") as f:
                 f.write(json.dumps(row) + "\n")
 
+    if lead and jax.default_backend() == "cpu":  # the first step and validation compile first
+        print(f"{config.name}: compiling the train and validation steps (minutes on a small CPU, where XLA may "
+              "print a 'Very slow compile' banner: harmless, training then runs)", file=sys.stderr, flush=True)
     if start == 0 and val_batches:
         log({"step": 0, **validate(state)})
     bar = None
