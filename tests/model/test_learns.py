@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,6 +14,10 @@ from cloak_jax.model import get_config
 
 STEPS = 200  # issue budget: <= 300
 NUM_NOISE = 8  # (noise, t) draws per example, sharing one prefix pass
+# The suite compiles at XLA CPU -O0 (tests/conftest.py): cheap compiles, slower code. This test
+# runs its train step 200 times, so that one program is compiled at XLA's default level instead
+# (a per-function override of the process-wide flag; the same operations, faster code).
+STEP_COMPILER_OPTIONS = {"xla_backend_optimization_level": 2}
 
 
 def test_debug_overfits_fixed_batch():
@@ -28,7 +34,7 @@ def test_debug_overfits_fixed_batch():
     def eval_loss(p):  # fixed (noise, t) draws: a deterministic before/after comparison
         return jnp.mean(jax.vmap(lambda k: nnx.merge(graphdef, p).compute_loss(k, batch))(eval_keys))
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=STEP_COMPILER_OPTIONS)
     def step(p, opt_state, rng):
         loss, grads = jax.value_and_grad(lambda p: nnx.merge(graphdef, p).compute_loss(rng, batch, NUM_NOISE))(p)
         updates, opt_state = tx.update(grads, opt_state, p)
