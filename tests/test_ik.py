@@ -217,6 +217,9 @@ def test_iterates_match_mink(name):
 def test_converged_objective_and_errors_match_mink():
     """Run both to convergence: objective <= Mink's + 1 %, tips <= 1 mm wherever Mink's are."""
     rng = np.random.default_rng(6)
+    # jitted (the same functions): called eagerly, the MJX FK inside them runs op by op, each op
+    # its own small compile and dispatch; jitted, each is one program per embodiment
+    objective, residuals = jax.jit(ik.objective), jax.jit(ik.residuals)
     for name in ("franka_umi", "franka_hand"):
         for _ in range(2):
             emb, frames, kn, p, t, q0, _ = _problem(name, rng, spread=0.1)
@@ -225,10 +228,10 @@ def test_converged_objective_and_errors_match_mink():
                 kn64, p64, t64 = _f64(kn, p, t)
                 m = _mjx64(emb)
                 q = ik.solve(kn64, p64, t64, jnp.asarray(q0), n_iters=150)
-                f_ours = float(ik.objective(m, kn64, p64, t64, q))
-                f_ref = float(ik.objective(m, kn64, p64, t64, jnp.asarray(q_ref)))
-                r_ours = np.asarray(ik.residuals(m, kn64, t64, q).pos[:2])
-                r_ref = np.asarray(ik.residuals(m, kn64, t64, jnp.asarray(q_ref)).pos[:2])
+                f_ours = float(objective(m, kn64, p64, t64, q))
+                f_ref = float(objective(m, kn64, p64, t64, jnp.asarray(q_ref)))
+                r_ours = np.asarray(residuals(m, kn64, t64, q).pos[:2])
+                r_ref = np.asarray(residuals(m, kn64, t64, jnp.asarray(q_ref)).pos[:2])
             assert f_ours <= 1.01 * f_ref
             assert np.all((r_ref > 1e-3) | (r_ours <= 1e-3))
 
@@ -258,7 +261,7 @@ def test_limits_hold_every_iteration_and_unreachable_is_best_effort():
     f0 = float(f(emb.mjx_model, kn32, p32, t32, jnp.asarray(q0, jnp.float32)))
     f1 = float(f(emb.mjx_model, kn32, p32, t32, jnp.asarray(qs[-1])))
     assert f1 < f0
-    res = ik.residuals(emb.mjx_model, kn32, t32, jnp.asarray(qs[-1]))
+    res = jax.jit(ik.residuals)(emb.mjx_model, kn32, t32, jnp.asarray(qs[-1]))  # jitted: see test_converged_...
     assert np.all(np.isfinite(res.pos)) and float(res.pos.min()) > 2.0  # reports how far it is
 
 
