@@ -89,13 +89,16 @@ def test_robotiq_tips_match_pytorch_kinematics_on_its_urdf():
     chain = pk.build_chain_from_urdf(text.encode()).to(dtype=torch.float64)
     gs = np.linspace(0, 1, 17)
     q = np.asarray(e.qpos(np.stack([e.arm_home()] * len(gs)), gs), dtype=np.float64)
-    # ours: tips in the Robotiq's base_link frame
-    tip_pos, _ = kinematics.site_poses(e, q, e.tip_sites)
-    base_pos, base_rot = kinematics.body_poses(e, q, ["robotiq/base_link"])
-    ours = np.einsum("bji,bnj->bni", np.asarray(base_rot[:, 0], np.float64),
-                     np.asarray(tip_pos, np.float64) - np.asarray(base_pos, np.float64))
-    # reference: pytorch-kinematics on the same URDF, joints from our qpos (names without prefix)
     m = e.mj_model
+    # ours: tips in the Robotiq's base_link frame, from MJX's FK of the 17 states padded to
+    # N_CONFIGS rows (test_mjx_fk_matches_mj_kinematics's compiled batch: no compile of its own)
+    P = kinematics.forward(e, np.concatenate([q, np.repeat(q[-1:], N_CONFIGS - len(q), 0)]))
+    tips, base = [m.site(s).id for s in e.tip_sites], m.body("robotiq/base_link").id
+    tip_pos = np.asarray(P.site_xpos, np.float64)[: len(q), tips]  # [17, 2, 3]
+    base_pos = np.asarray(P.xpos, np.float64)[: len(q), base, None]  # [17, 1, 3]
+    base_rot = np.asarray(P.xmat, np.float64)[: len(q), base]  # [17, 3, 3]
+    ours = np.einsum("bji,bnj->bni", base_rot, tip_pos - base_pos)
+    # reference: pytorch-kinematics on the same URDF, joints from our qpos (names without prefix)
     th = {}
     for jn in chain.get_joint_parameter_names():
         th[jn] = torch.tensor(q[:, m.joint("robotiq/" + jn).qposadr[0]], dtype=torch.float64)
