@@ -150,16 +150,23 @@ def test_batched_equals_single_and_one_trace(ours):
     assert render._render_batch._cache_size() - before <= 1  # one trace for all single calls
 
 
+# The chunk tests below render 8 images in chunks of 3 (the last padded): the kernel's shapes of 8
+# and 3 images are those test_matches_mujoco (chunks of 8) and test_batched_equals_single_and_one_trace
+# / test_only_gripper_joints_matter (3 images) compile, so they add no compile of their own.
+N_CHUNKED, CHUNK = 8, 3
+
+
 def test_chunked_batches_equal_one_call(model, geom_ids):
     """A batch above max_batch runs in padded chunks: same masks and overflow as one call."""
     rng = np.random.default_rng(14)
-    cases = [_random_case(rng) for _ in range(5)]
+    cases = [_random_case(rng) for _ in range(N_CHUNKED)]
     qs, Ts = np.stack([c[0] for c in cases]), np.stack([c[1] for c in cases])
     whole = raster.MaskRenderer(model, geom_ids, "hand")
-    chunked = raster.MaskRenderer(model, geom_ids, "hand", max_batch=2)
+    chunked = raster.MaskRenderer(model, geom_ids, "hand", max_batch=CHUNK)
+    assert N_CHUNKED % CHUNK and whole.max_batch >= N_CHUNKED  # padded chunks vs one call
     m1, o1 = whole.render(qs, Ts, K, H, W, return_overflow=True)
     m2, o2 = chunked.render(qs, Ts, K, H, W, return_overflow=True)
-    assert m2.shape == (5, H, W) and o2.shape == (5,)
+    assert m2.shape == (N_CHUNKED, H, W) and o2.shape == (N_CHUNKED,)
     np.testing.assert_array_equal(np.asarray(m1), np.asarray(m2))
     np.testing.assert_array_equal(np.asarray(o1), np.asarray(o2))
     with pytest.raises(ValueError, match="max_batch"):
@@ -170,9 +177,9 @@ def test_traced_chunks_map_one_kernel(model, geom_ids):
     """Inside jit, chunks run as one `lax.map` of the kernel: same masks as the eager chunks,
     shared or per-image cameras, and a program whose size does not grow with the batch."""
     rng = np.random.default_rng(15)
-    cases = [_random_case(rng) for _ in range(5)]
+    cases = [_random_case(rng) for _ in range(N_CHUNKED)]
     qs, Ts = np.stack([c[0] for c in cases]), np.stack([c[1] for c in cases])
-    r = raster.MaskRenderer(model, geom_ids, "hand", max_batch=2)
+    r = raster.MaskRenderer(model, geom_ids, "hand", max_batch=CHUNK)
     eager_m, eager_o = r.render(qs, Ts, K, H, W, return_overflow=True)
     jit_m, jit_o = jax.jit(lambda q, T: r.render(q, T, K, H, W, return_overflow=True))(qs, Ts)
     np.testing.assert_array_equal(np.asarray(jit_m), np.asarray(eager_m))
@@ -251,12 +258,15 @@ def test_near_plane_paths_agree(model, geom_ids):
     r = raster.MaskRenderer(model, geom_ids, "hand", znear=0.01)
     q_cut, T_cut = _near_plane_view()
     rng = np.random.default_rng(12)
-    cases = [_random_case(rng) for _ in range(3)]  # nothing behind the near plane
+    # 1 + 7 = 8 images, the batch of test_matches_mujoco's chunks: at the default cut_slots (the
+    # compacted path) this is that test's compiled program (znear is an argument of it)
+    cases = [_random_case(rng) for _ in range(7)]  # nothing behind the near plane
     qs = np.stack([q_cut] + [c[0] for c in cases])
     Ts = np.stack([T_cut] + [c[1] for c in cases])
     alone = [np.asarray(r(q, T, K, H, W)) for q, T in zip(qs, Ts)]  # 1st: cut; others: not
     n_t = r.mesh.num_triangles
-    for slots in (n_t, 64, 2):  # all faces; compacted; too few slots -> all-faces fallback
+    assert 2 < r.cut_slots < n_t  # the default compacts
+    for slots in (n_t, r.cut_slots, 2):  # all faces; compacted; too few slots -> all-faces fallback
         r.cut_slots = slots
         m, ov = r.render(qs, Ts, K, H, W, return_overflow=True)
         assert not np.asarray(ov).any()
@@ -459,10 +469,10 @@ assert len(jax.local_devices()) == 2
 m = t.mujoco.MjModel.from_xml_string(t._scene_xml())
 ids = [m.geom(n).id for n in t.MASK_GEOMS]
 rng = np.random.default_rng(3)
-cases = [t._random_case(rng) for _ in range(5)]
+cases = [t._random_case(rng) for _ in range(t.N_CHUNKED)]
 qs, Ts = np.stack([c[0] for c in cases]), np.stack([c[1] for c in cases])
 one = raster.MaskRenderer(m, ids, "hand", max_batch=8).render(qs, Ts, t.K, t.H, t.W)
-r = raster.MaskRenderer(m, ids, "hand", max_batch=2)
+r = raster.MaskRenderer(m, ids, "hand", max_batch=t.CHUNK)
 two = r.render(qs, Ts, t.K, t.H, t.W)
 assert len(r._on_device) == 2, r._on_device.keys()
 np.testing.assert_array_equal(np.asarray(one), np.asarray(two))
