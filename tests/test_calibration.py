@@ -462,7 +462,13 @@ def test_bad_episodes_are_flagged_and_never_stop_the_batch(emb):
     mismatch = (rng.integers(0, 255, (12, H, W, 3), dtype=np.uint8), np.zeros(9, np.float32))
     nan_g = (good[0], np.full(12, np.nan, np.float32))
     eps = [no_open, black, good, mismatch, nan_g]
-    res = calibrate_episodes(emb, eps, K, T0, **FAST)
+    # A short solve: what is checked is which episodes are flagged and that the good one is solved
+    # at all, not how well. The iteration limits, round and restart counts are runtime values of
+    # the compiled solver (`solve.RUNTIME_FIELDS`), so this is the program of
+    # test_pose_adapted_rounds_fix_the_median_rule (5 episodes, adapted rounds on) with ~30
+    # iterations instead of up to 980 (80 + 2 rounds x 3 stages x 150) on a random-frame target.
+    res = calibrate_episodes(emb, eps, K, T0, **dict(FAST, max_iter=20), pgt_adapt_rounds=1, restart_max_iter=10,
+                             pgt_adapt_restarts=0)
     st = [r.status for r in res]
     assert "open frames" in st[0]
     assert "empty pseudo-ground-truth" in st[1]
@@ -564,11 +570,13 @@ def test_figure_shows_the_pseudo_gt_the_solver_fitted(monkeypatch):
     monkeypatch.setattr(figure, "pseudo_gt_mask", spy)
     opts = CalibrationOptions(pgt_open_px=3, pgt_otsu=("intensity",))
     rng = np.random.default_rng(0)
-    frames = rng.integers(0, 255, (4, 90, 160, 3), dtype=np.uint8)
+    # the file's image size: the panel's mask renders are `_mask`'s program (what is checked is
+    # which options reach the pseudo-GT, not the picture)
+    frames = rng.integers(0, 255, (4, H, W, 3), dtype=np.uint8)
     T = np.asarray(emb.wrist_camera.T_ee_cam)
-    panel = figure.calibration_panels(emb, frames, np.zeros(4), emb.wrist_camera.K(90, 160), T, T,
+    panel = figure.calibration_panels(emb, frames, np.zeros(4), emb.wrist_camera.K(H, W), T, T,
                                       options=opts, quantiles=(0.25, 0.75))
-    assert panel.shape == (90, 4 * 160, 3)
+    assert panel.shape == (H, 4 * W, 3)
     np.testing.assert_array_equal(seen.pop("quantiles"), [0.25, 0.75])
     assert seen == opts.pseudo_gt_kwargs()
 
