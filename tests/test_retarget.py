@@ -176,11 +176,13 @@ def test_unreachable_chunk_is_best_effort_within_limits(src):
     trg = robots.load("franka_hand")
     T = np.eye(4)
     T[0, 3] = -0.5  # the target's base in the source's base frame: the tips are ~1.2 m away
-    q_src = _source_chunk(src, amp=0.0)[1:3]
+    # the whole H-step chunk at the trip fixture's weights: the compiled solve of
+    # trip[franka_hand]'s chunk (the base offset is an argument of it, not a static option)
+    q_src = _source_chunk(src, amp=0.0)[1:]
     q_src[:, 1] = 1.7  # panda_joint2 near its limit: the arm stretched forward
     q_src[:, 3] = -0.1
     q_now = np.asarray(trg.qpos(trg.arm_home(), 0.0))
-    q = np.asarray(rt.src2trg(src, trg, q_src, q_now, weights=dataclasses.replace(W_S2T, n_iters=40), T_src_trg=T))
+    q = np.asarray(rt.src2trg(src, trg, q_src, q_now, weights=W_S2T, T_src_trg=T))
     assert np.all(np.isfinite(q))
     m = trg.mj_model
     assert np.all(q >= m.jnt_range[:, 0] - 1e-6) and np.all(q <= m.jnt_range[:, 1] + 1e-6)
