@@ -30,12 +30,20 @@ def from_source(variant, train):
     return jax.jit(lambda k, w, m, g: p.from_source(k, w, m, g, train=train))
 
 
+REF_CHUNK = 4  # the `toy` fixture paints 4 frames per rasterizer call: the same compiled shape
+
+
 def reference_masks(batch, dilate_px):
-    """The rasterizer called directly, at intrinsics letterboxed by hand, cut to the band."""
+    """The rasterizer called directly, at intrinsics letterboxed by hand, cut to the band
+    (REF_CHUNK frames per call: each image's mask does not depend on the batch it is drawn in,
+    tests/test_raster.py::test_batched_equals_single_and_one_trace)."""
     emb = robots.load("franka_robotiq")
     K = letterbox_intrinsics(emb.wrist_camera.K(180, 320), 180, 320, 224, 224)
-    q = emb.qpos(batch["qpos_src"][:, :7], batch["qpos_src"][:, 7])
-    m = np.asarray(raster.render_mask(emb, q, batch["T_ee_cam"], K, 224, 224, dilate_px))
+    q = np.asarray(emb.qpos(batch["qpos_src"][:, :7], batch["qpos_src"][:, 7]))
+    T = np.asarray(batch["T_ee_cam"])
+    assert len(q) % REF_CHUNK == 0, len(q)
+    m = np.concatenate([np.asarray(raster.render_mask(emb, q[i:i + REF_CHUNK], T[i:i + REF_CHUNK], K, 224, 224,
+                                                      dilate_px)) for i in range(0, len(q), REF_CHUNK)])
     return m & np.asarray(letterbox_band(180, 320, 224, 224))
 
 
