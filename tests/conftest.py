@@ -66,21 +66,23 @@ COMPILE_EVENTS = (
 # only with `--dist loadfile --no-loadscope-reorder`; by default it starts with the files that
 # have the MOST tests, which puts these few-test heavy files last. Other files keep their order.
 # Order: each file's wall seconds summed over its tests in the quiet -O0 run of session 13
-# (docs/test_times.md, "The suite at -O0"), largest first (the rest are under 15 s each). Handed
-# out longest first, that run's files split 904 / 904 s over two workers; its actual order (the
-# six files of session 12's list first) gave 964 / 844 s.
+# (docs/test_times.md, "The suite at -O0"), less what the speed3 round then cut from its tests
+# (measured per test, alone: test_calibration -54 s, test_raster -30, test_ik -30, test_kinematics
+# -16, test_retarget -22, train/test_masks -17, model/test_learns -42), largest first; the rest are
+# under 15 s each. Handed out longest first, that run's files split 904 / 904 s over two workers;
+# its actual order (the six files of session 12's list first) gave 964 / 844 s.
 HEAVY_FILES = (
-    "tests/test_calibration.py",  # 238 s
     "tests/test_policy.py",  # 220 s
-    "tests/test_raster.py",  # 201 s
-    "tests/train/test_masks.py",  # 159 s
-    "tests/test_retarget.py",  # 147 s
-    "tests/test_ik.py",  # 118 s
-    "tests/test_kinematics.py",  # 108 s
-    "tests/model/test_learns.py",  # 107 s
+    "tests/test_calibration.py",  # ~184 s
+    "tests/test_raster.py",  # ~171 s
+    "tests/train/test_masks.py",  # ~142 s
+    "tests/test_retarget.py",  # ~125 s
     "tests/train/test_sharding.py",  # 97 s
+    "tests/test_kinematics.py",  # ~92 s
+    "tests/test_ik.py",  # ~88 s
     "tests/sim/test_oracle.py",  # 82 s
     "tests/train/test_resume.py",  # 73 s
+    "tests/model/test_learns.py",  # ~65 s
     "tests/model/test_masking.py",  # 22 s
     "tests/train/test_config.py",  # 18 s
     "tests/serving/test_real_policy.py",  # 18 s
