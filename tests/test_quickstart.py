@@ -156,3 +156,19 @@ def test_deploy_figure_says_how_each_chunk_was_retargeted():
     assert _solve_text(row, 50.0) == "chunk: chained > 50 mm -> unchained kept"
     row = {"chunk_solve": "chained", "chunk_resolved": True, "chunk_tip_err_mm_max": 80.0}
     assert "unchained no better" in _solve_text(row, 50.0)
+
+
+def test_a_first_train_run_on_a_fresh_fixture_says_what_it_made_not_that_stats_were_stale(tmp_path, capsys):
+    """`train.py --config debug_cloak` on a new machine makes the fixture, then the stats of its own split:
+    one plain sentence, not a stale-statistics notice about a split the user never chose."""
+    from cloak_jax import train
+    from cloak_jax.train.loop import _loader_data
+
+    cfg = train.get_config("debug_cloak").replace(dataset_dir=str(tmp_path / "data"))
+    assert cfg.make_fixture
+    _loader_data(cfg, cfg.model_config())
+    out = capsys.readouterr().out
+    assert f"made the synthetic fixture at {tmp_path / 'data'}" in out and f"val_fraction {cfg.val_fraction}" in out
+    assert "recomputed" not in out
+    _loader_data(cfg, cfg.model_config())  # the second run finds everything current and says nothing
+    assert "norm stats" not in capsys.readouterr().out

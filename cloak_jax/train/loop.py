@@ -102,7 +102,8 @@ def _loader_data(config: TrainConfig, model_config) -> Data:
     from cloak_jax.data import pipeline, synthetic
 
     root = Path(config.dataset_dir)
-    if config.make_fixture and not (root / "meta" / "info.json").is_file():
+    made = config.make_fixture and not (root / "meta" / "info.json").is_file()
+    if made:
         synthetic.fixture(root)
     if not (root / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"no dataset at {root} (meta/info.json missing): generate one with "
@@ -122,7 +123,10 @@ def _loader_data(config: TrainConfig, model_config) -> Data:
                          f"set wrist_src_hw = {list(hw)} (and the intrinsics for that size)")
     if jax.process_index() == 0:  # one writer; the others wait for it
         done = pipeline.ensure_norm_stats(dc, episodes)
-        if done:
+        if done and made:  # the fixture's own statistics are for its default split, not this config's
+            print(f"made the synthetic fixture at {root}; its norm stats are over this config's train split "
+                  f"({len(episodes.episodes('train'))} episodes, val_fraction {dc.val_fraction})", flush=True)
+        elif done:
             print(done, flush=True)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
