@@ -106,6 +106,27 @@ bench_serving() {
   return $rc
 }
 
+bench_table() {  # issue 21: the whole 4 x 4 x 12 table for the `debug` policy on this machine (16 cores + GPU)
+  local left=${KIT_TABLE_TIMEOUT:-420} t0=$SECONDS
+  if [ -n "${KIT_DEADLINE_S:-}" ]; then left=$((KIT_DEADLINE_S - SECONDS - 10)); fi
+  [ "$left" -lt 120 ] && { log "no time left for the table ($left s)"; return 1; }
+  if ls -d out/train/debug_table/[0-9]* >/dev/null 2>&1; then log "debug_table run present: kept"; else
+    log "train debug_cloak for 2 steps (the fixture; the CPU table's policy)"
+    JAX_PLATFORMS=cpu timeout 240 "$PY" experiments/train.py --config debug_cloak --num-train-steps 2 \
+      --checkpoint-dir out/train/debug_table --overwrite --no-progress 2>&1 | tail -2
+    ls -d out/train/debug_table/[0-9]* >/dev/null 2>&1 || { log "no debug_table checkpoint"; return 1; }
+  fi
+  left=$((left - (SECONDS - t0)))
+  log "evaluate it: 4 x 4 x 12, --workers ${KIT_TABLE_WORKERS:-16} --batch 12, JAX on ${KIT_TABLE_PLATFORM:-cuda}, $left s"
+  XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=${KIT_TABLE_PLATFORM:-cuda} timeout "$left" "$PY" \
+    experiments/evaluate.py --run out/train/debug_table --out out/eval/debug_table --overwrite \
+    --workers "${KIT_TABLE_WORKERS:-16}" --batch 12 --no-filmstrips ${KIT_TABLE_ARGS:-} 2>&1 | grep -v "evaluate debug_table:" | tail -30
+  local rc=${PIPESTATUS[0]}
+  log "table: $(wc -l < out/eval/debug_table/results.jsonl 2>/dev/null) trials written (rc $rc)"
+  cp out/eval/debug_table/results.jsonl "$OUT/table_debug.jsonl" 2>/dev/null
+  return "$rc"
+}
+
 # ---- Table 1 in simulation (issue 22): data -> frame cache -> train (variants side by side) -> eval
 KIT_DEMOS=${KIT_DEMOS:-150}            # demonstrations per task
 KIT_DATA=${KIT_DATA:-out/data/sim_tasks}
