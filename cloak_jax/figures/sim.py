@@ -57,7 +57,7 @@ def bars(summary: dict, path: str | Path) -> Path:
     embs = list(dict.fromkeys(e for e, _ in summary))
     methods = list(dict.fromkeys(m for _, m in summary))
     width = 0.8 / max(len(methods), 1)
-    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(embs), 3.2))
+    fig, ax = plt.subplots(figsize=(3.4 + 1.6 * len(embs), 3.2))
     x = np.arange(len(embs))
     for j, m in enumerate(methods):
         vals = [summary.get((e, m), (np.nan, 0.0)) for e in embs]
@@ -66,7 +66,7 @@ def bars(summary: dict, path: str | Path) -> Path:
     ax.set_xticks(x, embs)
     ax.set_ylim(0, 105)
     ax.set_ylabel("task-averaged progression (%)")
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), title="method", title_fontsize=8)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     path = Path(path)
