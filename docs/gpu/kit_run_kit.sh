@@ -7,8 +7,8 @@
 #
 # Needs, carried with the repo: .whl (cp312 wheels, installed --no-deps to $SITE), .gl
 # (libglvnd/libEGL debs, unpacked only if the device has no libEGL.so.1), .gpu_assets (minimal
-# copies of the asset packages rtbdata / airo_models / robosuite_models, stubs for cv2 and
-# orbax.checkpoint that are put on the path only when the device lacks the real ones).
+# copies of the asset packages rtbdata / airo_models / robosuite_models / i2rt). Built by
+# docs/gpu/build_kit.sh; cv2 and orbax-checkpoint are the device image's own.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -18,7 +18,6 @@ export PYTHONUNBUFFERED=1 MUJOCO_GL=egl PYOPENGL_PLATFORM=egl
 KIT_BENCHES=${KIT_BENCHES:-"sim serving"}
 KIT_WHL=${KIT_WHL:-.whl}      # local tests: a folder of cp311 wheels
 SITE=${KIT_SITE:-/tmp/site}
-STUBS=${KIT_STUBS:-/tmp/kit_stubs}
 KIT_TARGETS=${KIT_TARGETS:-"franka_umi"}
 KIT_ITERS=${KIT_ITERS:-30}
 KIT_SIM_STEPS=${KIT_SIM_STEPS:-200}
@@ -62,19 +61,12 @@ setup_python() {
   else  # no pip in that interpreter: a wheel is a zip; unpack it (no scripts needed here)
     "$PY" -c "import sys, zipfile; [zipfile.ZipFile(w).extractall(sys.argv[1]) for w in sys.argv[2:]]" "$SITE" "$KIT_WHL"/*.whl || return 1
   fi
-  # Stubs only for what the device lacks (a real cv2 / orbax there is used as is).
-  rm -rf $STUBS && mkdir -p $STUBS
-  local m
-  for m in cv2 orbax can; do
-    PYTHONPATH=$SITE "$PY" -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('$m') is None)" \
-      || { cp -r ".gpu_assets/stubs/$m" $STUBS/; log "stub for $m (not on the device)"; }
-  done
-  export PYTHONPATH=$SITE:$STUBS:$ROOT/.gpu_assets:$ROOT
+  export PYTHONPATH=$SITE:$ROOT/.gpu_assets:$ROOT  # cv2 and orbax: the device image's own
   "$PY" - <<'EOF'
 import importlib, importlib.util, os, sys
 print("python", sys.version.split()[0], sys.executable)
 for m in ("numpy", "scipy", "jax", "jaxlib", "mujoco", "flax", "optax", "trimesh", "websockets", "openpi_client", "PIL",
-          "sentencepiece", "cv2", "orbax.checkpoint"):
+          "sentencepiece", "cv2", "orbax.checkpoint", "can"):
     try:
         mod = importlib.import_module(m)
         print(f"  {m:16s} {str(getattr(mod, '__version__', '?')):24s} {os.path.dirname(str(getattr(mod, '__file__', None)))}")
