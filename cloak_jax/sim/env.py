@@ -8,7 +8,9 @@ Control (`step(q_target)`, one 15 Hz step; kinematic tracking, documented limits
     clipped to their limits, then move at most `ARM_SPEED` / 15 rad per step towards it; the
     gripper command g_cmd is read from the finger joints (`retarget.g_of_q`) and the fingers
     follow at most `GRIP_RATE` in g per step (their coupling from `Embodiment.qpos`).
-  * holding (`cloak_jax.sim.grasp`): the one rule on the embodiment's own tips and g_cmd.
+  * holding (`cloak_jax.sim.grasp`): the one rule on the embodiment's own tips and g_cmd,
+    checked along a closing gripper's motion every `GRIP_SWEEP` in g (the fingers stop at the
+    first object they close on, however fast the gripper closes).
   * physics: `SUBSTEPS` MuJoCo steps per control step; objects are free bodies under gravity
     colliding with the table, containers, the towel and each other; the robot and a held object
     are set kinematically (the robot has no collision geometry: it never pushes objects).
@@ -35,6 +37,7 @@ DT = 1.0 / FPS
 SUBSTEPS = 16  # MuJoCo steps per control step (4.2 ms each)
 ARM_SPEED = 2.0  # rad/s, every arm joint (about the Franka's and YAM's rated joint speeds)
 GRIP_RATE = 0.2  # g per step: open -> closed in 5 steps (0.33 s)
+GRIP_SWEEP = 0.02  # g, the resolution at which a closing gripper is checked for an object to stop on
 MAX_STEPS = 900  # 60 s at 15 Hz
 YAM_HOME_MID = (0.45, 0.0, 0.20)  # where another arm's home tip midpoint sits (world, m)
 
@@ -282,10 +285,18 @@ class SimEnv:
         arm_t = np.clip(q_target[self.emb.arm_qadr], lo, hi)
         self.arm = self.arm + np.clip(arm_t - self.arm, -ARM_SPEED * DT, ARM_SPEED * DT)
         self.g_cmd = self.g_of_q(q_target)
-        self.g = self.g + float(np.clip(self.g_cmd - self.g, -GRIP_RATE, GRIP_RATE))
-        self._set_robot()
-        mujoco.mj_kinematics(self.model, self.data)
-        self._update_hold()
+        g1 = self.g + float(np.clip(self.g_cmd - self.g, -GRIP_RATE, GRIP_RATE))
+        # closing on nothing held: sweep the fingers' motion so that they stop at the first object
+        # they close on (a fast gripper, e.g. the hand, would otherwise close past a thin object
+        # between one step's check and the next); otherwise one check at the step's end
+        n = int(np.ceil((g1 - self.g) / GRIP_SWEEP)) if self.held < 0 and g1 > self.g else 1
+        for g in np.linspace(self.g, g1, n + 1)[1:]:
+            self.g = float(g)
+            self._set_robot()
+            mujoco.mj_kinematics(self.model, self.data)
+            self._update_hold()
+            if self.held >= 0:
+                break
         self._set_robot()
         mujoco.mj_kinematics(self.model, self.data)
         self._physics()
@@ -320,4 +331,4 @@ class SimEnv:
             self.renderer = None
 
 
-__all__ = ["ARM_SPEED", "DT", "FPS", "GRIP_RATE", "MAX_STEPS", "SUBSTEPS", "SimEnv", "build_model", "mount_pose"]
+__all__ = ["ARM_SPEED", "DT", "FPS", "GRIP_RATE", "GRIP_SWEEP", "MAX_STEPS", "SUBSTEPS", "SimEnv", "build_model", "mount_pose"]

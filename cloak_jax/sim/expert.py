@@ -6,6 +6,11 @@ trial; the synthetic dataset and the oracle policy both use it:
   * waypoints: the tip midpoint (+ gripper opening) above the grasp, at the grasp, closing,
     lifting, over the place location, lowering, opening, retreating; for the towel the hem's arc
     about the hinge instead of the carry (`plan`);
+  * gripper: commanded fully open (g = 0) or fully closed (g = `CLOSED`), as DROID's operators
+    mostly command it (and openpi's DROID client enforces, binarizing at 0.5); closed on an object
+    the fingers stall on its surface (`cloak_jax.sim.env`), so the waypoints' IK uses the finger
+    geometry at that stall, g_of_width(object width). A policy's noisy closed command (say 0.7)
+    then still holds: the object is released only once the command opens the tips to its width;
   * orientation: the home pose's gripper-down flange turned about z so that the jaws close across
     the object (a box's face, across a marker's or the hem's axis; cylinders and balls keep it);
   * every waypoint is solved from the home pose by `cloak_jax.ik` (all at once, one vmapped
@@ -113,7 +118,7 @@ __all__ = ["FPS", "IK_ITERS", "PLAN_SPEED", "flange_and_tips", "jaw_yaw", "join"
 # ----------------------------------------------------------------------------- task plans
 
 HOVER = 0.10  # m, above the grasp before descending
-GRIP_SQUEEZE = 0.012  # m, the commanded jaw width below the object's width
+CLOSED = 1.0  # the commanded gripper while holding (the fingers stall on the object)
 TOWEL_RELEASE = {"fold": np.deg2rad(155.0), "unfold": np.deg2rad(20.0)}  # hinge angle where the expert lets go
 
 
@@ -128,6 +133,9 @@ def _down_rotation(src: Embodiment) -> tuple[np.ndarray, np.ndarray]:
 
 def task_waypoints(src: Embodiment, trial: dict, world: dict) -> tuple[np.ndarray, list]:
     """(flange rotation R [3, 3], [(tip midpoint [3], g, min frames)]) of the expert for `trial`.
+
+    g: the finger opening the waypoint's IK assumes: 0 (open) or, holding, the stall opening
+    g_of_width(object width); `plan` commands `CLOSED` wherever g > 0.
 
     world: the simulator's state at the start: "T_obj" (list of [4, 4] object poses), and for the
     towel "hinge" (point [3]), "R_towel" [3, 3] (base panel frame), "hem" [3].
@@ -148,7 +156,7 @@ def task_waypoints(src: Embodiment, trial: dict, world: dict) -> tuple[np.ndarra
         dyaw = jaw_yaw(jaw0, float(np.arctan2(axis[1], axis[0])), np.pi, np.pi / 2)
         R = tf.rot_z(dyaw) @ R_home
         w = 2 * scene.Towel.hem_radius  # across the hem's axis
-        g_c = g_of_w(max(w - GRIP_SQUEEZE, 0.0))
+        g_c = g_of_w(w)  # where the fingers stall on it
         hy, th, r = t["half"][1], scene.Towel.thickness, scene.Towel.hem_radius
         off = np.array([0.0, -(2 * hy - r), -th])  # the hem centre in the flap frame
 
@@ -179,7 +187,7 @@ def task_waypoints(src: Embodiment, trial: dict, world: dict) -> tuple[np.ndarra
     R = tf.rot_z(dyaw) @ R_home
     u = np.r_[tf.rot_z(dyaw)[:2, :2] @ jaw0, 0.0]
     w = grasp.width_across(shape, o["size"], T_o[:3, :3], u)
-    g_c = g_of_w(max(w - GRIP_SQUEEZE, 0.0))
+    g_c = g_of_w(w)  # where the fingers stall on it
     hh = o["half_height"]
     p = T_o[:3, 3]
     grasp_p = p + [0, 0, 0.25 * hh]
@@ -213,6 +221,6 @@ def plan(src: Embodiment, trial: dict, world: dict, arm0: np.ndarray) -> np.ndar
                            np.array([ways[k][1] for k in solve]), R)
     points = []
     it = iter(arms)
-    for mid, g, n in ways:
-        points.append((np.r_[next(it), g], n) if n >= 0 else (None, n))
+    for mid, g, n in ways:  # the command: open, or closed (the fingers stall at the IK's g)
+        points.append((np.r_[next(it), CLOSED if g > 0 else 0.0], n) if n >= 0 else (None, n))
     return join(np.r_[arm0, 0.0], points)

@@ -23,6 +23,11 @@ def test_demo_episode_records_the_executed_expert():
     np.testing.assert_allclose(state[1:, :7], action[:-1, :7], atol=1e-5)
     assert np.abs(np.diff(state[:, :7], axis=0)).max() <= 2.0 / 15 + 1e-6
     assert state[0, 7] == 0 and state[:, 7].max() > 0.3  # opens, closes on the object
+    # the expert commands fully closed (DROID's binarized gripper); the fingers stall on the object
+    from cloak_jax.sim.expert import CLOSED
+
+    assert action[0, 7] == 0 and action[:, 7].max() == CLOSED and action[-1, 7] < 0.5  # opening at the end
+    assert state[:, 7].max() < CLOSED - 0.05
     w = ep["videos"][lay.wrist]
     assert w.shape == (n, 180, 320, 3) and w.dtype == np.uint8 and w.std() > 10
     assert ep["task"].startswith(("Remove", "Take"))

@@ -122,3 +122,24 @@ def test_hold_rule_in_sim(name):
         assert env.held == -1
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("name", robots.names())
+def test_a_gripper_closing_in_one_step_still_stops_on_the_object(name, monkeypatch):
+    """The rule is checked along the fingers' motion (`GRIP_SWEEP`), not only where a step ends:
+    a gripper that closes fully in one step (GRIP_RATE = 1) takes the cube between its tips
+    instead of closing past it."""
+    from cloak_jax.sim import env as env_mod
+
+    monkeypatch.setattr(env_mod, "GRIP_RATE", 1.0)
+    emb = robots.load(name)
+    env = SimEnv(emb, _cube_trial(), render=False)
+    try:
+        _put_between_tips(env)
+        q_closed = np.asarray(emb.qpos(emb.arm_home(), 1.0), np.float64)
+        env.step(q_closed)
+        assert env.held == 0 and env.g < 0.99  # taken within the step (the gap within MARGIN of the cube)
+        env.step(q_closed)  # and the fingers then stop at its surface
+        assert env.held == 0 and abs(np.linalg.norm(np.subtract(*env.tips())) - env._held_width) < 2e-3
+    finally:
+        env.close()
