@@ -62,6 +62,14 @@ setup_python() {
     "$PY" -c "import sys, zipfile; [zipfile.ZipFile(w).extractall(sys.argv[1]) for w in sys.argv[2:]]" "$SITE" "$KIT_WHL"/*.whl || return 1
   fi
   export PYTHONPATH=$SITE:$ROOT/.gpu_assets:$ROOT  # cv2 and orbax: the device image's own
+  local m  # a carried wheel built for another jax than the image's (seen 2026-12-22: flax 0.12.8 on jax 0.11.2): use the image's
+  for m in flax optax; do
+    local probe="import $m"; [ "$m" = flax ] && probe="from flax import nnx"
+    if ! "$PY" -c "$probe" >/dev/null 2>&1; then
+      rm -rf "$SITE/$m" "$SITE/$m"-*.dist-info
+      log "carried $m does not import with the image's jax: removed, the image's own is used"
+    fi
+  done
   "$PY" - <<'EOF'
 import importlib, importlib.util, os, sys
 print("python", sys.version.split()[0], sys.executable)
