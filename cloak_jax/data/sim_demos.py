@@ -19,6 +19,15 @@ executes the expert's targets plus Gaussian noise (`noise_rad` per joint, fresh 
 joints only), while the recorded action stays the expert's clean target. The policy so sees
 states off the expert's path labelled with the way back to it. Episodes whose task then fails are
 labelled failed (and skipped by the reader), as are any the expert itself fails.
+
+Gripper slips (recovery from an early close): in a share `slip_prob` of the episodes, drawn
+independently of the arm noise, the gripper is commanded closed for `SLIP_STEPS` steps during
+the approach (starting at least `SLIP_START` steps in and ending at least `SLIP_CLEARANCE` steps
+before the expert's own close, so the fingers close on nothing and have time to reopen), while
+the recorded gripper action stays the expert's (open). The policy so sees the state a premature
+close produces (fingers fully shut, g = 1, holding nothing), which the expert alone never
+reaches, labelled with the way out of it: open again. A policy trained without it closed early
+and never reopened (docs/sim_benchmark.md, attempt 2).
 """
 
 from __future__ import annotations
@@ -35,34 +44,65 @@ from cloak_jax.data.synthetic import perturbed_camera, write_dataset
 
 NOISE_PROB = 0.5  # share of the episodes executed with noise
 NOISE_RAD = 0.02  # per-joint standard deviation of that noise, rad
+SLIP_PROB = 0.5  # share of the episodes with one gripper slip
+SLIP_STEPS = (6, 12)  # its length in steps, uniform over this closed range
+SLIP_START = 4  # the earliest step it starts at
+SLIP_CLEARANCE = 12  # steps between its end and the expert's own close (the fingers reopen in 5)
 
 
-class _Noisy:
-    """The expert with Gaussian noise on the arm targets it executes; `clean` holds what it meant."""
+class _Perturbed:
+    """The expert executed with arm noise and an optional gripper slip; `clean` holds what it meant.
+
+    sigma: the arm noise's per-joint std (0: none); slip: draw a slip window (module docstring)
+    from `rng` at the first query, once the expert's plan (and so its first close) is known.
+    """
 
     needs_images = False
 
-    def __init__(self, policy, arm_qadr, sigma: float, rng: np.random.Generator):
-        self.policy, self.arm, self.sigma, self.rng = policy, np.asarray(arm_qadr), float(sigma), rng
-        self.clean: list[np.ndarray] = []
+    def __init__(self, policy, arm_qadr, grip_qadr, q_closed, sigma: float, slip: bool, rng: np.random.Generator):
+        self.policy, self.arm, self.grip, self.sigma, self.rng = policy, np.asarray(arm_qadr), np.asarray(grip_qadr), float(sigma), rng
+        self.q_closed = np.asarray(q_closed, np.float64)[self.grip]  # the finger joints fully closed
+        self.slip = bool(slip)
+        self.reset()
 
     def reset(self) -> None:
         self.policy.reset()
-        self.clean = []
+        self.clean: list[np.ndarray] = []
+        self.t = 0  # rows handed out so far = steps executed (the loop runs every row: horizon = chunk length)
+        self.window: tuple[int, int] | None = None  # the slip's steps [start, end), None: no slip
+
+    def _draw_window(self, env) -> tuple[int, int] | None:
+        g = np.array([env.g_of_q(q) for q in self.policy.plan])
+        closes = np.flatnonzero(g > 0.5)
+        n = int(self.rng.integers(SLIP_STEPS[0], SLIP_STEPS[1] + 1))
+        last_start = (int(closes[0]) if len(closes) else len(g)) - SLIP_CLEARANCE - n
+        if last_start < SLIP_START:
+            return None  # the approach is too short for a slip that reopens in time
+        start = int(self.rng.integers(SLIP_START, last_start + 1))
+        return start, start + n
 
     def infer(self, obs: dict):
         out = self.policy.infer(obs)
+        if self.slip and self.window is None and self.t == 0:
+            self.window = self._draw_window(obs["sim"])
         clean = np.asarray(out.actions, np.float64)
         noisy = clean.copy()
-        noisy[:, self.arm] += self.rng.normal(0.0, self.sigma, (len(clean), len(self.arm)))
+        if self.sigma > 0:
+            noisy[:, self.arm] += self.rng.normal(0.0, self.sigma, (len(clean), len(self.arm)))
+        if self.window is not None:
+            steps = self.t + np.arange(len(clean))
+            sel = (steps >= self.window[0]) & (steps < self.window[1])
+            noisy[np.ix_(sel, self.grip)] = self.q_closed
+        self.t += len(clean)
         self.clean = list(clean)  # the loop executes this chunk's steps in order, next()'ing these
         return dataclasses.replace(out, actions=noisy)
 
 
 def make_episode(task: str, seed: int, index: int, cam_trans: float = 0.005, cam_rot_deg: float = 2.0,
-                 noise_prob: float = NOISE_PROB, noise_rad: float = NOISE_RAD) -> dict:
+                 noise_prob: float = NOISE_PROB, noise_rad: float = NOISE_RAD, slip_prob: float = SLIP_PROB) -> dict:
     """Demonstration `index` of `task` in a dataset seeded `seed` (same dict as `synthetic.make_episode`
-    plus "record": the stage detector's result, and "noise_rad": the execution noise, 0 if none)."""
+    plus "record": the stage detector's result, "noise_rad": the execution noise, 0 if none, and
+    "slip": the gripper slip's steps [start, end), None if none)."""
     from cloak_jax.sim import trials
     from cloak_jax.sim.env import SimEnv
     from cloak_jax.sim.policies import Oracle
@@ -76,7 +116,10 @@ def make_episode(task: str, seed: int, index: int, cam_trans: float = 0.005, cam
     rows = {k: [] for k in ("state", "action", "wrist", "exterior", "ee", "cam")}
     arm = src.arm_qadr
     sigma = noise_rad if rng.random() < noise_prob else 0.0
-    policy = _Noisy(Oracle(src), arm, sigma, rng)
+    # the slip has its own stream: an episode without one executes exactly what it did before slips existed
+    slip = np.random.default_rng([seed, TASKS.index(task), index, 11])
+    policy = _Perturbed(Oracle(src), arm, src.gripper_qadr, src.qpos(src.arm_home(), 1.0), sigma,
+                        slip.random() < slip_prob, slip)
 
     def record(env: SimEnv, executed: np.ndarray) -> None:
         a = policy.clean.pop(0)  # the expert's target for this step (executed: it plus the noise)
@@ -105,7 +148,7 @@ def make_episode(task: str, seed: int, index: int, cam_trans: float = 0.005, cam
     }
     videos = {lay.wrist: np.stack(rows["wrist"]), lay.exterior[0]: np.stack(rows["exterior"])}
     return {"columns": columns, "videos": videos, "task": prompt, "T_ee_cam": env.T_ee_cam, "success": rec["success"],
-            "record": rec, "noise_rad": sigma}
+            "record": rec, "noise_rad": sigma, "slip": policy.window}
 
 
 def _one(job) -> dict:

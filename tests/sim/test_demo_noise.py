@@ -22,3 +22,21 @@ def test_noisy_demo_executes_noise_but_records_the_clean_expert():
     dev = s_n[1:, :7] - a_n[:-1, :7]
     assert 0.012 < dev.std() < 0.03 and abs(dev.mean()) < 0.005
     assert noisy["success"]  # the expert's plan survives noise of this size
+
+
+def test_a_gripper_slip_closes_on_nothing_and_records_the_expert_open():
+    lay = Layout()
+    ep = sim_demos.make_episode("move", seed=0, index=1, noise_prob=0.0, slip_prob=1.0)
+    clean = sim_demos.make_episode("move", seed=0, index=1, noise_prob=0.0, slip_prob=0.0)
+    assert clean["slip"] is None
+    start, end = ep["slip"]
+    lo, hi = sim_demos.SLIP_STEPS
+    assert sim_demos.SLIP_START <= start and lo <= end - start <= hi
+    s, a = ep["columns"][lay.state], ep["columns"][lay.action]
+    # executed: the fingers shut fully (nothing between them to stall on), then reopen after the window
+    assert s[end, 7] > 0.99 and np.all(s[end + 5 : end + 8, 7] < 1e-6)
+    # recorded: the expert's open command throughout, identical to the episode without a slip
+    np.testing.assert_array_equal(a[: end + 1, 7], 0.0)
+    np.testing.assert_allclose(a[:, :7], clean["columns"][lay.action][:, :7], atol=1e-9)
+    # the slip ends far enough before the expert's own close, and the task still succeeds
+    assert np.flatnonzero(a[:, 7] > 0.5)[0] >= end + sim_demos.SLIP_CLEARANCE and ep["success"]
