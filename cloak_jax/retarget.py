@@ -59,6 +59,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from cloak_jax import ik, lie
+from cloak_jax._mjx import mjx
 from cloak_jax import transforms as tf
 from cloak_jax.robots import Embodiment
 
@@ -304,7 +305,45 @@ def _trg2src_core(mt, ms, pl: Plan, q_trg, q_src_prev, T_ts, *, src, trg, n_iter
 
 
 def _dtype():
-    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    """The host dtype of the inputs a call hands its jitted function (numpy: no conversion op)."""
+    return np.float64 if jax.config.jax_enable_x64 else np.float32
+
+
+@functools.lru_cache(maxsize=64)
+def _batched(core, a: Embodiment, b: Embodiment, weights: Weights, x64: bool, options: tuple, device=None):
+    """`core` vmapped over a leading batch and jitted, once per (direction, a, b, weights,
+    options, precision, device): plan a -> b cast and placed once and both MJX models closed
+    over, so a call transfers and flattens only its own arrays. (Before, every call rebuilt and
+    cast the plan and flattened two MJX models into a vmap of the core: ~25-35 ms of host time
+    per call on the 2-core CPU, several times the solve itself; docs/benchmarks.md.)
+    device: where the solve runs (None: JAX's default device; the plan and models are put there)."""
+    pl = ik.cast(plan(a, b, weights), jnp.float64 if x64 else jnp.float32)
+    if device is None:
+        ma, mb = a.mjx_model, b.mjx_model  # built (cached) outside any trace
+    else:
+        pl = jax.device_put(pl, device)
+        with jax.ensure_compile_time_eval():
+            ma, mb = (mjx.put_model(e.mj_model, device=device) for e in (a, b))
+    kw = dict(options)
+    return jax.jit(lambda qa, qb, T: jax.vmap(lambda x, y: core(ma, mb, pl, x, y, T, **kw))(qa, qb))
+
+
+def _device(device):
+    """None | a jax.Device | a platform name ("cpu", "gpu"): the device retargeting runs on."""
+    if device is None or isinstance(device, jax.Device):
+        return device
+    if isinstance(device, str):
+        try:
+            return jax.devices(device)[0]
+        except RuntimeError as e:
+            raise ValueError(f"retargeting device {device!r}: no such platform here ({e}); use 'cpu', "
+                             f"a platform jax.devices() lists, or None for JAX's default") from None
+    raise TypeError(f"device must be None, a jax.Device or a platform name like 'cpu', got {type(device).__name__}")
+
+
+def _run(f, device, *args):
+    """f(*args), the numpy inputs placed on `device` first (None: left to JAX's default)."""
+    return f(*(args if device is None else jax.device_put(args, device)))
 
 
 def _check(emb: Embodiment, q, what: str, lead: str) -> np.ndarray:
@@ -382,6 +421,7 @@ def src2trg(
     wrist: str = "matched",
     fingers: str = "set",
     T_src_trg: Float[Array, "4 4"] | None = None,
+    device=None,
 ) -> Float[Array, "*b H nq_t"]:
     """Retarget a chunk of source actions (full qpos) onto the target, from its current qpos.
 
@@ -390,7 +430,9 @@ def src2trg(
     chunks is vmapped. Joint limits hold on every returned qpos; unreachable tips give the
     best-effort solution (see `tip_residuals`), never NaN. T_src_trg: the target's base pose in
     the source's base frame (None: the same base, right for end-effectors on the source's arm;
-    another arm needs its mounting, e.g. `mount_at_home`).
+    another arm needs its mounting, e.g. `mount_at_home`). device: where the solve runs (None:
+    JAX's default; "cpu" or a jax.Device, e.g. the host CPU beside a GPU that runs the model: the
+    solve's sequential LM iterations on small matrices are latency-bound on a GPU).
     """
     _common(source, target)
     check_options(grip, wrist, fingers)
@@ -402,14 +444,12 @@ def src2trg(
         raise ValueError(f"src2trg: batch shapes differ: q_src_chunk {qs.shape} vs q_trg_now {qt.shape}")
     batch, H = qs.shape[:-2], qs.shape[-2]
     dt = _dtype()
-    pl = ik.cast(plan(source, target, weights), dt)
-    core = functools.partial(
-        _src2trg_core, src=source, trg=target, n_iters=weights.n_iters, grip=grip, chain=bool(chain), wrist=wrist, fingers=fingers
-    )
-    ms, mt = source.mjx_model, target.mjx_model  # built (cached) outside any trace
-    T = jnp.asarray(_check_T(T_src_trg, "src2trg T_src_trg"), dt)
-    f = jax.vmap(lambda a, b: core(ms, mt, pl, a, b, T))
-    out = f(jnp.asarray(qs.reshape((-1, H, source.nq)), dt), jnp.asarray(qt.reshape((-1, target.nq)), dt))
+    T = np.asarray(_check_T(T_src_trg, "src2trg T_src_trg"), dt)
+    opts = (("src", source), ("trg", target), ("n_iters", weights.n_iters), ("grip", grip), ("chain", bool(chain)),
+            ("wrist", wrist), ("fingers", fingers))
+    dev = _device(device)
+    f = _batched(_src2trg_core, source, target, weights, dt == np.float64, opts, dev)
+    out = _run(f, dev, np.asarray(qs.reshape((-1, H, source.nq)), dt), np.asarray(qt.reshape((-1, target.nq)), dt), T)
     return out.reshape(batch + (H, target.nq))
 
 
@@ -424,9 +464,10 @@ def trg2src(
     wrist: str = "matched",
     fingers: str = "set",
     T_src_trg: Float[Array, "4 4"] | None = None,
+    device=None,
 ) -> Float[Array, "*b nq_s"]:
     """The source qpos whose tips sit at the target's tips (the policy's state input).
-    T_src_trg: the target's base pose in the source's base frame, as for `src2trg`."""
+    T_src_trg: the target's base pose in the source's base frame; device: as for `src2trg`."""
     _common(source, target)
     check_options(grip, wrist, fingers)
     qt = _check(target, q_trg, "trg2src q_trg", "[*b, ")
@@ -435,12 +476,12 @@ def trg2src(
         raise ValueError(f"trg2src: batch shapes differ: q_trg {qt.shape} vs q_src_prev {qs.shape}")
     batch = qt.shape[:-1]
     dt = _dtype()
-    pl = ik.cast(plan(target, source, weights), dt)
-    core = functools.partial(_trg2src_core, src=source, trg=target, n_iters=weights.n_iters, grip=grip, wrist=wrist, fingers=fingers)
-    mt, ms = target.mjx_model, source.mjx_model  # built (cached) outside any trace
-    T = jnp.asarray(np.linalg.inv(_check_T(T_src_trg, "trg2src T_src_trg")), dt)  # source base in the target's
-    f = jax.vmap(lambda a, b: core(mt, ms, pl, a, b, T))
-    out = f(jnp.asarray(qt.reshape((-1, target.nq)), dt), jnp.asarray(qs.reshape((-1, source.nq)), dt))
+    T = np.asarray(np.linalg.inv(_check_T(T_src_trg, "trg2src T_src_trg")), dt)  # source base in the target's
+    opts = (("src", source), ("trg", target), ("n_iters", weights.n_iters), ("grip", grip), ("wrist", wrist),
+            ("fingers", fingers))
+    dev = _device(device)
+    f = _batched(_trg2src_core, target, source, weights, dt == np.float64, opts, dev)
+    out = _run(f, dev, np.asarray(qt.reshape((-1, target.nq)), dt), np.asarray(qs.reshape((-1, source.nq)), dt), T)
     return out.reshape(batch + (source.nq,))
 
 
@@ -449,30 +490,28 @@ class TipResiduals(NamedTuple):
     rot: Float[Array, "*b 2"]  # geodesic angle to the aligned tip orientation (rad)
 
 
-@jax.jit
-def _residuals_core(ma, mb, pl: Plan, q_a, q_b, T_a_b):
-    def one(qa, qb):
-        pos, rot = tip_targets(pl, in_base(ik.frames(ma, pl.a.kin, qa), T_a_b), g_of_q(pl.a, qa), g_of_q(pl.b, qb))
-        fb = ik.frames(mb, pl.b.kin, qb)
-        dp = jnp.linalg.norm(fb.pos[:2] - pos[:2], axis=-1)
-        dr = jnp.linalg.norm(lie.so3_log(jnp.swapaxes(fb.rot[:2], -1, -2) @ rot[:2]), axis=-1)
-        return TipResiduals(dp, dr)
-
-    return jax.vmap(one)(q_a, q_b)
+def _residuals_core(ma, mb, pl: Plan, qa, qb, T_a_b) -> TipResiduals:
+    """Tip errors of b at qb against a's tips at qa (one pair)."""
+    pos, rot = tip_targets(pl, in_base(ik.frames(ma, pl.a.kin, qa), T_a_b), g_of_q(pl.a, qa), g_of_q(pl.b, qb))
+    fb = ik.frames(mb, pl.b.kin, qb)
+    dp = jnp.linalg.norm(fb.pos[:2] - pos[:2], axis=-1)
+    dr = jnp.linalg.norm(lie.so3_log(jnp.swapaxes(fb.rot[:2], -1, -2) @ rot[:2]), axis=-1)
+    return TipResiduals(dp, dr)
 
 
 def tip_residuals(a: Embodiment, q_a: Float[Array, "*b nq_a"], b: Embodiment, q_b: Float[Array, "*b nq_b"],
-                  T_a_b: Float[Array, "4 4"] | None = None) -> TipResiduals:
+                  T_a_b: Float[Array, "4 4"] | None = None, device=None) -> TipResiduals:
     """Tip errors of b at q_b against a's tips at q_a (either direction; batch shapes must match).
-    T_a_b: b's base pose in a's base frame (None: the same base)."""
+    T_a_b: b's base pose in a's base frame (None: the same base); device: as for `src2trg`."""
     _common(a, b)
     qa = _check(a, q_a, "tip_residuals q_a", "[*b, ")
     qb = _check(b, q_b, "tip_residuals q_b", "[*b, ")
     if qa.shape[:-1] != qb.shape[:-1]:
         raise ValueError(f"tip_residuals: batch shapes differ: {qa.shape} vs {qb.shape}")
     dt = _dtype()
-    pl = ik.cast(plan(a, b, SRC2TRG), dt)
     batch = qa.shape[:-1]
-    r = _residuals_core(a.mjx_model, b.mjx_model, pl, jnp.asarray(qa.reshape(-1, a.nq), dt),
-                        jnp.asarray(qb.reshape(-1, b.nq), dt), jnp.asarray(_check_T(T_a_b, "tip_residuals T_a_b"), dt))
+    dev = _device(device)
+    f = _batched(_residuals_core, a, b, SRC2TRG, dt == np.float64, (), dev)
+    r = _run(f, dev, np.asarray(qa.reshape(-1, a.nq), dt), np.asarray(qb.reshape(-1, b.nq), dt),
+             np.asarray(_check_T(T_a_b, "tip_residuals T_a_b"), dt))
     return TipResiduals(*(x.reshape(batch + (2,)) for x in r))

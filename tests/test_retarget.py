@@ -199,6 +199,16 @@ class _OneTip:
     """An embodiment-like object with a single tip (stands in for a robot without [tips] pair)."""
 
 
+def test_an_explicit_device_solves_the_same(src, trip):
+    """device="cpu" (the host beside a GPU) places the plan and the MJX models there: same result."""
+    import jax
+
+    trg, q_src, _, q_trg, q_back = trip
+    q = rt.trg2src(trg, src, q_trg, q_src[:-1], weights=W_T2S, device="cpu")
+    assert q.devices() == {jax.devices("cpu")[0]}
+    np.testing.assert_array_equal(np.asarray(q), q_back)
+
+
 def test_bad_input_errors(src):
     trg = robots.load("franka_umi")
     q_src = _source_chunk(src)[1:]
@@ -232,3 +242,5 @@ def test_bad_input_errors(src):
         rt.src2trg(src, trg, q_src, q_now, grip="width_m")
     with pytest.raises(TypeError, match="Embodiment"):
         rt.src2trg("franka_robotiq", trg, q_src, q_now)
+    with pytest.raises(ValueError, match="no such platform"):
+        rt.trg2src(trg, src, q_now, q_src[0], device="tpu")

@@ -7,6 +7,7 @@ the GIL), into one uint8 [N, h, w, 3] array per camera; `FrameCache.open` maps t
 is then a page-cache read, shared by every process that trains on the same dataset.
 
     cache = FrameCache.build(episodes, "out/data/sim/frame_cache")   # once (or DataConfig.frame_cache)
+    cache = FrameCache.ensure(episodes, "out/data/sim/frame_cache")  # open it, building it first if missing
     episodes.sample(e, t, frames=cache)                              # same sample, no decoding
 
 A cache belongs to one dataset state: `index.json` holds a fingerprint of the kept episodes
@@ -14,10 +15,16 @@ A cache belongs to one dataset state: `index.json` holds a fingerprint of the ke
 and modification time), and `open(..., episodes)`
 refuses a cache whose fingerprint differs (the dataset was regenerated or re-downloaded), naming
 the fix. Disk: h * w * 3 bytes per frame and camera (180 x 320: 173 kB).
+
+Several trainers on one dataset (the variants side by side) may start together: `ensure` holds
+an exclusive lock on `<root>.lock` (POSIX `flock`) while it checks for the cache and builds it,
+so one process builds and the others wait and open the result. (Two unsynchronized `build`s
+into one folder delete each other's files mid-write.)
 """
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -85,6 +92,18 @@ class FrameCache:
                                  f"{index['fingerprint']}, the dataset's now {now}): delete the folder and build "
                                  f"it again (FrameCache.build)")
         return cls(root, index)
+
+    @classmethod
+    def ensure(cls, episodes, root: Path, threads: int | None = None, progress: bool = True) -> "FrameCache":
+        """The cache at `root` for these episodes, built first if it has no index (one builder at a
+        time across processes: the lock in the module docstring). A stale cache is refused as by `open`."""
+        root = Path(root)
+        root.parent.mkdir(parents=True, exist_ok=True)
+        with open(root.with_name(root.name + ".lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+            if (root / INDEX).is_file():
+                return cls.open(root, episodes)
+            return cls.build(episodes, root, threads, progress)
 
     @classmethod
     def build(cls, episodes, root: Path, threads: int | None = None, progress: bool = True) -> "FrameCache":

@@ -172,12 +172,9 @@ def open_frame_cache(config: DataConfig, episodes: Episodes):
     """`config.frame_cache` opened for these episodes (built when missing; None when not configured)."""
     if config.frame_cache is None:
         return None
-    from cloak_jax.data.frame_cache import INDEX, FrameCache
+    from cloak_jax.data.frame_cache import FrameCache
 
-    root = Path(config.frame_cache)
-    if not (root / INDEX).is_file():
-        return FrameCache.build(episodes, root)
-    return FrameCache.open(root, episodes)
+    return FrameCache.ensure(episodes, Path(config.frame_cache))
 
 
 def write_norm_stats(config: DataConfig, episodes: Episodes | None = None) -> Path:

@@ -69,3 +69,33 @@ def test_a_stale_or_missing_cache_is_refused(config, tmp_path):
     os.utime(video, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # the dataset was rewritten
     with pytest.raises(ValueError, match="another state of the dataset"):
         FrameCache.open(tmp_path / "cache", episodes)
+
+
+def test_trainers_starting_together_build_the_cache_once(config, tmp_path, monkeypatch):
+    """ensure() under its lock: concurrent callers (threads here, processes in use) build once, all open it."""
+    import threading
+
+    episodes = open_episodes(config)
+    builds, real_build = [], FrameCache.build.__func__
+    start = threading.Barrier(3)
+
+    def counting_build(cls, *a, **k):
+        builds.append(threading.get_ident())
+        return real_build(cls, *a, **k)
+
+    monkeypatch.setattr(FrameCache, "build", classmethod(counting_build))
+    caches = []
+
+    def trainer():
+        start.wait()
+        caches.append(FrameCache.ensure(episodes, tmp_path / "cache", threads=1, progress=False))
+
+    threads = [threading.Thread(target=trainer) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(builds) == 1 and len(caches) == 3
+    e = int(sorted(episodes.episodes("train"))[0])
+    for c in caches:
+        np.testing.assert_array_equal(c.frame(e, 1, episodes.layout.wrist), episodes.frame(e, 1, episodes.layout.wrist))
