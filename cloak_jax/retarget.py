@@ -64,7 +64,7 @@ from cloak_jax import transforms as tf
 from cloak_jax.robots import Embodiment
 
 __all__ = ["Weights", "SRC2TRG", "TRG2SRC", "src2trg", "trg2src", "tip_residuals", "TipResiduals", "plan",
-           "mount_at_home", "check_options"]
+           "mount_at_home", "check_options", "resolve_device"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -328,8 +328,9 @@ def _batched(core, a: Embodiment, b: Embodiment, weights: Weights, x64: bool, op
     return jax.jit(lambda qa, qb, T: jax.vmap(lambda x, y: core(ma, mb, pl, x, y, T, **kw))(qa, qb))
 
 
-def _device(device):
-    """None | a jax.Device | a platform name ("cpu", "gpu"): the device retargeting runs on."""
+def resolve_device(device):
+    """None | a jax.Device | a platform name ("cpu", "gpu") -> the device retargeting runs on
+    (None: JAX's default); an unknown platform raises ValueError naming the choices."""
     if device is None or isinstance(device, jax.Device):
         return device
     if isinstance(device, str):
@@ -447,7 +448,7 @@ def src2trg(
     T = np.asarray(_check_T(T_src_trg, "src2trg T_src_trg"), dt)
     opts = (("src", source), ("trg", target), ("n_iters", weights.n_iters), ("grip", grip), ("chain", bool(chain)),
             ("wrist", wrist), ("fingers", fingers))
-    dev = _device(device)
+    dev = resolve_device(device)
     f = _batched(_src2trg_core, source, target, weights, dt == np.float64, opts, dev)
     out = _run(f, dev, np.asarray(qs.reshape((-1, H, source.nq)), dt), np.asarray(qt.reshape((-1, target.nq)), dt), T)
     return out.reshape(batch + (H, target.nq))
@@ -479,7 +480,7 @@ def trg2src(
     T = np.asarray(np.linalg.inv(_check_T(T_src_trg, "trg2src T_src_trg")), dt)  # source base in the target's
     opts = (("src", source), ("trg", target), ("n_iters", weights.n_iters), ("grip", grip), ("wrist", wrist),
             ("fingers", fingers))
-    dev = _device(device)
+    dev = resolve_device(device)
     f = _batched(_trg2src_core, target, source, weights, dt == np.float64, opts, dev)
     out = _run(f, dev, np.asarray(qt.reshape((-1, target.nq)), dt), np.asarray(qs.reshape((-1, source.nq)), dt), T)
     return out.reshape(batch + (source.nq,))
@@ -510,7 +511,7 @@ def tip_residuals(a: Embodiment, q_a: Float[Array, "*b nq_a"], b: Embodiment, q_
         raise ValueError(f"tip_residuals: batch shapes differ: {qa.shape} vs {qb.shape}")
     dt = _dtype()
     batch = qa.shape[:-1]
-    dev = _device(device)
+    dev = resolve_device(device)
     f = _batched(_residuals_core, a, b, SRC2TRG, dt == np.float64, (), dev)
     r = _run(f, dev, np.asarray(qa.reshape(-1, a.nq), dt), np.asarray(qb.reshape(-1, b.nq), dt),
              np.asarray(_check_T(T_a_b, "tip_residuals T_a_b"), dt))

@@ -42,6 +42,7 @@ def main(argv=None) -> None:
     ap.add_argument("--model", default="debug", help="cloak_jax.model config: debug | tiny | small | pi05")
     ap.add_argument("--target", default="franka_umi", help="cloak_jax.robots name of the target")
     ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--retarget-device", default=None, help="where retargeting runs, e.g. 'cpu' (default: JAX's default)")
     args = ap.parse_args(argv)
 
     from cloak_jax import retarget, robots
@@ -57,7 +58,8 @@ def main(argv=None) -> None:
     T = None  # a target on another arm (the YAM) stands where its grasp frame meets the source's at home
     if args.target == "yam":
         T = retarget.mount_at_home(robots.load(config.source_embodiment), robots.load(args.target))
-    policy = Policy(config, graphdef, params, toy_norm_stats(config.source_embodiment), args.target, T_src_trg=T)
+    policy = Policy(config, graphdef, params, toy_norm_stats(config.source_embodiment), args.target, T_src_trg=T,
+                    retarget_options={"device": args.retarget_device})
     trg, src = policy.target, policy.source
     rs = np.random.default_rng(0)
     q = np.asarray(trg.qpos(trg.arm_home(), 0.3))
@@ -69,7 +71,7 @@ def main(argv=None) -> None:
     chunk = np.asarray(src.qpos(out.source_actions[:, :-1], out.source_actions[:, -1]))[None]
 
     def s2t():
-        return retarget.src2trg(src, trg, chunk, q[None], T_src_trg=T)
+        return retarget.src2trg(src, trg, chunk, q[None], T_src_trg=T, device=policy.options["device"])
 
     parts = {"trg2src (state)": lambda: policy.source_qpos(q),
              "wrist mask (render + vote)": lambda: policy.wrist_masks(obs["wrist"], q).patch_mask,

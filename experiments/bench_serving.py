@@ -62,12 +62,13 @@ def _policy(args):
     T = None  # another arm (the YAM) stands where its grasp frame meets the source's at home
     if args.target == "yam":
         T = retarget.mount_at_home(robots.load(source), robots.load(args.target))
+    opts = {"device": args.retarget_device}
     if args.run:
-        return Policy.load(args.run, args.target, T_src_trg=T)
+        return Policy.load(args.run, args.target, T_src_trg=T, retarget_options=opts)
     from cloak_jax.train.source import toy_norm_stats
 
     graphdef, params = nnx.split(config.model_config().create(jax.random.key(0)), nnx.Param)
-    return Policy(config, graphdef, params, toy_norm_stats(source), args.target, T_src_trg=T)
+    return Policy(config, graphdef, params, toy_norm_stats(source), args.target, T_src_trg=T, retarget_options=opts)
 
 
 def main(argv=None) -> None:
@@ -77,6 +78,7 @@ def main(argv=None) -> None:
     ap.add_argument("--target", default="franka_umi", help="cloak_jax.robots name of the target")
     ap.add_argument("--form", default="both", choices=["native", "224", "both"], help="the wrist/exterior frames sent")
     ap.add_argument("--iters", type=int, default=20)
+    ap.add_argument("--retarget-device", default=None, help="where retargeting runs, e.g. 'cpu' (default: JAX's default)")
     args = ap.parse_args(argv)
 
     from cloak_jax import retarget
@@ -153,13 +155,14 @@ def main(argv=None) -> None:
     parts = {"target mask (render + vote)": lambda: policy.wrist_masks(obs["wrist"], q).patch_mask}
     if not policy.same:
         parts["trg2src (state)"] = lambda: policy.source_qpos(q)
-        parts["src2trg (chunk)"] = lambda: retarget.src2trg(src, trg, chunk, q[None], T_src_trg=policy.T_src_trg)
+        parts["src2trg (chunk)"] = lambda: retarget.src2trg(src, trg, chunk, q[None], T_src_trg=policy.T_src_trg,
+                                                                device=policy.options["device"])
     inner = {k: _median_ms(f, args.iters) for k, f in parts.items()}
 
     dev = jax.devices()[0]
     print(f"bench_serving: model {args.model if not args.run else args.run}, target {trg.name}, "
           f"{dev.platform} ({dev.device_kind}), client {client_name}, {args.iters} requests per form, "
-          f"policy built in {t_build:.1f} s")
+          f"policy built in {t_build:.1f} s, retargeting on {policy.options['device'] or 'the default device'}")
     for form, nbytes, t_first, ms in rows:
         print(f"\n### wrist/exterior frames: {form} ({nbytes / 1e3:.0f} kB request); first request "
               f"(compiles) {t_first:.1f} s")

@@ -106,6 +106,8 @@ def main(argv=None) -> None:
     ap.add_argument("--no-ema", action="store_true", help="the raw params, not the EMA ones")
     ap.add_argument("--num-steps", type=int, help="Euler steps of the sampler (default: the model's)")
     ap.add_argument("--seed", type=int, default=0, help="noise seed of each episode")
+    ap.add_argument("--retarget-device", default=None,
+                    help="where retargeting runs, e.g. 'cpu' (the host) while the model runs on a GPU (default: JAX's default)")
     ap.add_argument("--no-warmup", action="store_true", help="skip the warm-up steps (the first request compiles)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -119,7 +121,8 @@ def main(argv=None) -> None:
 
     target = robots.load(args.target)
     kw = {"T_ee_cam": None if args.T_ee_cam is None else read_T_ee_cam(args.T_ee_cam), "seed": args.seed,
-          "num_steps": args.num_steps, "step": args.step, "ema": not args.no_ema}
+          "num_steps": args.num_steps, "step": args.step, "ema": not args.no_ema,
+          "retarget_options": {"device": args.retarget_device}}
     if args.mount_at_home:
         from cloak_jax.train import run_config
 

@@ -187,6 +187,8 @@ def test_bad_observations_and_options_are_named(run_dir):
         Policy.load(path, "franka_umi", T_ee_cam=np.eye(4) * 2)
     with pytest.raises(ValueError, match="grip must be"):
         Policy.load(path, "franka_umi", retarget_options={"grip": "jaw"})
+    with pytest.raises(ValueError, match="no such platform"):
+        Policy.load(path, "franka_umi", retarget_options={"device": "tpu"})
     with pytest.raises(ValueError, match="max_chunk_tip_err"):
         Policy.load(path, "franka_umi", max_chunk_tip_err=0.0)
     with pytest.raises(FileNotFoundError, match="run.json"):

@@ -169,7 +169,8 @@ class Policy:
         T_src_trg: the target's base in the source's base frame (None: the same base;
         `retarget.mount_at_home` for another arm). num_steps: Euler steps (None: the model's).
         tokenizer: override the run's tokenizer path (e.g. moved files). retarget_options: keyword
-        options of `retarget.src2trg` / `trg2src` (grip, wrist, fingers; chain for src2trg).
+        options of `retarget.src2trg` / `trg2src` (grip, wrist, fingers; chain for src2trg; device,
+        e.g. "cpu": retargeting and the tip residuals on the host while the model runs on a GPU).
         max_chunk_tip_err: m; a chained chunk whose worst step's tip residual exceeds it is re-solved
         unchained and the better of the two returned (module docstring; inf: never).
         pad_batch: `infer_batch` runs its pieces on at least this many rows (None: the n of
@@ -207,10 +208,11 @@ class Policy:
                              f"({self.source.name!r}): give its base pose in the source's base frame, e.g. "
                              f"T_src_trg=cloak_jax.retarget.mount_at_home(source, target)")
         self.options = dict(retarget_options or {})
-        unknown = set(self.options) - {"grip", "wrist", "fingers", "chain"}
+        unknown = set(self.options) - {"grip", "wrist", "fingers", "chain", "device"}
         if unknown:
-            raise ValueError(f"retarget_options {sorted(unknown)} unknown; use grip, wrist, fingers, chain")
-        retarget.check_options(**{k: v for k, v in self.options.items() if k != "chain"})
+            raise ValueError(f"retarget_options {sorted(unknown)} unknown; use grip, wrist, fingers, chain, device")
+        retarget.check_options(**{k: v for k, v in self.options.items() if k not in ("chain", "device")})
+        self.options["device"] = retarget.resolve_device(self.options.get("device"))
         self.max_chunk_tip_err = float(max_chunk_tip_err)
         if not self.max_chunk_tip_err > 0:
             raise ValueError(f"max_chunk_tip_err must be > 0 m (inf: never re-solve), got {max_chunk_tip_err}")
@@ -482,7 +484,8 @@ class Policy:
         opts = {**self.options, "chain": chain}
         q = np.array(retarget.src2trg(self.source, self.target, q_src_chunk, np.asarray(q_trg),
                                       T_src_trg=self.T_src_trg, **opts), np.float64)
-        r = retarget.tip_residuals(self.source, q_src_chunk, self.target, q, T_a_b=self.T_src_trg)
+        r = retarget.tip_residuals(self.source, q_src_chunk, self.target, q, T_a_b=self.T_src_trg,
+                                   device=self.options["device"])
         return q, np.asarray(np.max(r.pos, axis=-1), np.float64)
 
 

@@ -20,6 +20,7 @@ KIT_WHL=${KIT_WHL:-.whl}      # local tests: a folder of cp311 wheels
 SITE=${KIT_SITE:-/tmp/site}
 KIT_TARGETS=${KIT_TARGETS:-"franka_umi"}
 KIT_ITERS=${KIT_ITERS:-30}
+KIT_RETARGET_DEVICES=${KIT_RETARGET_DEVICES:-"default cpu"}  # bench_serving once per entry: JAX's default device (the GPU) / the host
 KIT_SIM_STEPS=${KIT_SIM_STEPS:-200}
 KIT_SERVING_TIMEOUT=${KIT_SERVING_TIMEOUT:-420}
 KIT_SIM_TIMEOUT=${KIT_SIM_TIMEOUT:-150}
@@ -99,9 +100,14 @@ bench_sim() {
 
 bench_serving() {
   local t rc=0
+  local d dev
   for t in $KIT_TARGETS; do
-    log "bench_serving --model pi05 --target $t --iters $KIT_ITERS"
-    timeout "$KIT_SERVING_TIMEOUT" "$PY" experiments/bench_serving.py --model pi05 --target "$t" --iters "$KIT_ITERS" || rc=$?
+    for d in $KIT_RETARGET_DEVICES; do
+      dev=(); [ "$d" != default ] && dev=(--retarget-device "$d")
+      log "bench_serving --model pi05 --target $t --iters $KIT_ITERS ${dev[*]}"
+      timeout "$KIT_SERVING_TIMEOUT" "$PY" experiments/bench_serving.py --model pi05 --target "$t" --iters "$KIT_ITERS" \
+        "${dev[@]}" || rc=$?
+    done
   done
   return $rc
 }
