@@ -199,14 +199,21 @@ class _OneTip:
     """An embodiment-like object with a single tip (stands in for a robot without [tips] pair)."""
 
 
-def test_an_explicit_device_solves_the_same(src, trip):
-    """device="cpu" (the host beside a GPU) places the plan and the MJX models there: same result."""
-    import jax
+def test_an_explicit_device_solves_there_and_the_same():
+    """device= on a device other than the default (a second host device here, the host CPU beside a
+    GPU in use): the solve's output lives there and equals the default device's. A subprocess,
+    because the second device must exist before jax starts."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
 
-    trg, q_src, _, q_trg, q_back = trip
-    q = rt.trg2src(trg, src, q_trg, q_src[:-1], weights=W_T2S, device="cpu")
-    assert q.devices() == {jax.devices("cpu")[0]}
-    np.testing.assert_array_equal(np.asarray(q), q_back)
+    root = Path(__file__).parents[1]
+    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2",
+           "JAX_PLATFORMS": "cpu", "PYTHONPATH": os.pathsep.join([str(root)] + [p for p in [os.environ.get("PYTHONPATH")] if p])}
+    script = Path(__file__).with_name("retarget_device_run.py")
+    proc = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=900, cwd=root)
+    assert proc.returncode == 0 and "RESULT ok" in proc.stdout, proc.stdout[-2000:] + proc.stderr[-3000:]
 
 
 def test_bad_input_errors(src):

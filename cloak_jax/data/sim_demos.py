@@ -20,14 +20,16 @@ joints only), while the recorded action stays the expert's clean target. The pol
 states off the expert's path labelled with the way back to it. Episodes whose task then fails are
 labelled failed (and skipped by the reader), as are any the expert itself fails.
 
-Gripper slips (recovery from an early close): in a share `slip_prob` of the episodes, drawn
-independently of the arm noise, the gripper is commanded closed for `SLIP_STEPS` steps during
-the approach (starting at least `SLIP_START` steps in and ending at least `SLIP_CLEARANCE` steps
-before the expert's own close, so the fingers close on nothing and have time to reopen), while
-the recorded gripper action stays the expert's (open). The policy so sees the state a premature
-close produces (fingers fully shut, g = 1, holding nothing), which the expert alone never
-reaches, labelled with the way out of it: open again. A policy trained without it closed early
-and never reopened (docs/sim_benchmark.md, attempt 2).
+Gripper slips (recovery from an early close): in a share `slip_prob` of the episodes (fewer
+where the approach is too short for one; the episode's "slip" says which) the gripper is
+commanded closed for `SLIP_STEPS` steps of the approach, starting at least `SLIP_START` steps in
+and ending at least `SLIP_CLEARANCE` steps before the expert's own close, so the fingers close
+on nothing and have time to reopen; the recorded gripper action stays the expert's (open). The
+slip is drawn from its own random stream, so an episode's arm noise is the same with or without
+one. The policy so sees the state a premature close produces (fingers fully shut, g = 1,
+holding nothing), which the expert alone never reaches, labelled with the way out of it: open
+again. A policy trained without it closed early and never reopened (docs/sim_benchmark.md,
+attempt 2).
 """
 
 from __future__ import annotations
@@ -53,37 +55,42 @@ SLIP_CLEARANCE = 12  # steps between its end and the expert's own close (the fin
 class _Perturbed:
     """The expert executed with arm noise and an optional gripper slip; `clean` holds what it meant.
 
-    sigma: the arm noise's per-joint std (0: none); slip: draw a slip window (module docstring)
-    from `rng` at the first query, once the expert's plan (and so its first close) is known.
+    sigma: the arm noise's per-joint std (0: none), drawn from `rng`; slip_rng: None (no slip) or
+    the stream a slip window (module docstring) is drawn from at the first query, once the
+    expert's plan (and so its first close) is known. The two streams are separate, so an
+    episode's arm noise is the same with and without a slip. horizon: the steps the rollout
+    executes of each chunk (its open-loop horizon); the window is counted in executed steps.
     """
 
     needs_images = False
 
-    def __init__(self, policy, arm_qadr, grip_qadr, q_closed, sigma: float, slip: bool, rng: np.random.Generator):
+    def __init__(self, policy, arm_qadr, grip_qadr, q_closed, sigma: float, rng: np.random.Generator,
+                 slip_rng: np.random.Generator | None, horizon: int):
         self.policy, self.arm, self.grip, self.sigma, self.rng = policy, np.asarray(arm_qadr), np.asarray(grip_qadr), float(sigma), rng
         self.q_closed = np.asarray(q_closed, np.float64)[self.grip]  # the finger joints fully closed
-        self.slip = bool(slip)
+        self.slip_rng, self.horizon = slip_rng, int(horizon)
         self.reset()
 
     def reset(self) -> None:
         self.policy.reset()
         self.clean: list[np.ndarray] = []
-        self.t = 0  # rows handed out so far = steps executed (the loop runs every row: horizon = chunk length)
+        self.t = 0  # steps executed before the current chunk
         self.window: tuple[int, int] | None = None  # the slip's steps [start, end), None: no slip
 
     def _draw_window(self, env) -> tuple[int, int] | None:
+        # the plan's close is the earliest the executed close can come (the oracle's waits only delay it)
         g = np.array([env.g_of_q(q) for q in self.policy.plan])
         closes = np.flatnonzero(g > 0.5)
-        n = int(self.rng.integers(SLIP_STEPS[0], SLIP_STEPS[1] + 1))
+        n = int(self.slip_rng.integers(SLIP_STEPS[0], SLIP_STEPS[1] + 1))
         last_start = (int(closes[0]) if len(closes) else len(g)) - SLIP_CLEARANCE - n
         if last_start < SLIP_START:
             return None  # the approach is too short for a slip that reopens in time
-        start = int(self.rng.integers(SLIP_START, last_start + 1))
+        start = int(self.slip_rng.integers(SLIP_START, last_start + 1))
         return start, start + n
 
     def infer(self, obs: dict):
         out = self.policy.infer(obs)
-        if self.slip and self.window is None and self.t == 0:
+        if self.slip_rng is not None and self.window is None and self.t == 0:
             self.window = self._draw_window(obs["sim"])
         clean = np.asarray(out.actions, np.float64)
         noisy = clean.copy()
@@ -93,7 +100,7 @@ class _Perturbed:
             steps = self.t + np.arange(len(clean))
             sel = (steps >= self.window[0]) & (steps < self.window[1])
             noisy[np.ix_(sel, self.grip)] = self.q_closed
-        self.t += len(clean)
+        self.t += min(len(clean), self.horizon)
         self.clean = list(clean)  # the loop executes this chunk's steps in order, next()'ing these
         return dataclasses.replace(out, actions=noisy)
 
@@ -106,7 +113,7 @@ def make_episode(task: str, seed: int, index: int, cam_trans: float = 0.005, cam
     from cloak_jax.sim import trials
     from cloak_jax.sim.env import SimEnv
     from cloak_jax.sim.policies import Oracle
-    from cloak_jax.sim.rollout import run_episode
+    from cloak_jax.sim.rollout import OPEN_LOOP_HORIZON, run_episode
     from cloak_jax.sim.tasks import TASKS
 
     src = robots.load(robots.SOURCE)
@@ -116,10 +123,10 @@ def make_episode(task: str, seed: int, index: int, cam_trans: float = 0.005, cam
     rows = {k: [] for k in ("state", "action", "wrist", "exterior", "ee", "cam")}
     arm = src.arm_qadr
     sigma = noise_rad if rng.random() < noise_prob else 0.0
-    # the slip has its own stream: an episode without one executes exactly what it did before slips existed
+    # the slip has its own stream: the arm noise (from rng) is the same with or without one
     slip = np.random.default_rng([seed, TASKS.index(task), index, 11])
-    policy = _Perturbed(Oracle(src), arm, src.gripper_qadr, src.qpos(src.arm_home(), 1.0), sigma,
-                        slip.random() < slip_prob, slip)
+    policy = _Perturbed(Oracle(src), arm, src.gripper_qadr, src.qpos(src.arm_home(), 1.0), sigma, rng,
+                        slip if slip.random() < slip_prob else None, OPEN_LOOP_HORIZON)
 
     def record(env: SimEnv, executed: np.ndarray) -> None:
         a = policy.clean.pop(0)  # the expert's target for this step (executed: it plus the noise)
@@ -134,7 +141,7 @@ def make_episode(task: str, seed: int, index: int, cam_trans: float = 0.005, cam
         rows["cam"].append(tf.T_to_pose6(T_ee @ env.T_ee_cam))
 
     try:
-        rec = run_episode(env, policy, on_step=record)
+        rec = run_episode(env, policy, horizon=OPEN_LOOP_HORIZON, on_step=record)
     finally:
         env.close()
     lay = Layout()

@@ -22,7 +22,7 @@ KIT_TARGETS=${KIT_TARGETS:-"franka_umi"}
 KIT_ITERS=${KIT_ITERS:-30}
 KIT_RETARGET_DEVICES=${KIT_RETARGET_DEVICES:-"default cpu"}  # bench_serving once per entry: JAX's default device (the GPU) / the host
 KIT_SIM_STEPS=${KIT_SIM_STEPS:-200}
-KIT_SERVING_TIMEOUT=${KIT_SERVING_TIMEOUT:-420}
+KIT_SERVING_TIMEOUT=${KIT_SERVING_TIMEOUT:-270}  # per bench_serving run (session 16's pi05 run: ~105 s)
 KIT_SIM_TIMEOUT=${KIT_SIM_TIMEOUT:-150}
 
 log() { echo "== [kit $(date -u +%H:%M:%S)] $*"; }
@@ -106,7 +106,7 @@ bench_serving() {
       dev=(); [ "$d" != default ] && dev=(--retarget-device "$d")
       log "bench_serving --model pi05 --target $t --iters $KIT_ITERS ${dev[*]}"
       timeout "$KIT_SERVING_TIMEOUT" "$PY" experiments/bench_serving.py --model pi05 --target "$t" --iters "$KIT_ITERS" \
-        "${dev[@]}" || rc=$?
+        ${dev[@]+"${dev[@]}"} || rc=$?
     done
   done
   return $rc
