@@ -47,6 +47,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import cloak_jax  # noqa: E402,F401  (CPU XLA flag before jax)
 from cloak_jax import robots  # noqa: E402
+from cloak_jax.runs import WEIGHTS_DIR, WEIGHTS_INDEX  # noqa: E402
 from cloak_jax.sim import report, trials as trials_mod  # noqa: E402
 from cloak_jax.sim.env import MAX_STEPS  # noqa: E402
 from cloak_jax.sim.rollout import OPEN_LOOP_HORIZON  # noqa: E402
@@ -83,7 +84,7 @@ def parse(argv=None) -> argparse.Namespace:
 
 
 def check_run(run: str) -> None:
-    """A run dir must hold run.json and at least one checkpoint step."""
+    """A run dir must hold run.json and at least one checkpoint step, or exported evaluation weights."""
     if run in REFERENCE:
         return
     path = Path(run)
@@ -92,8 +93,11 @@ def check_run(run: str) -> None:
     if not (path / "run.json").is_file():
         raise SystemExit(f"--run {run}: no run.json, so not a training run's checkpoint dir (pass the "
                          f"--checkpoint-dir of experiments/train.py, e.g. out/train/<config>)")
+    if (path / WEIGHTS_DIR / WEIGHTS_INDEX).is_file():  # exported evaluation weights (export_weights.py)
+        return
     if not any(c.is_dir() and c.name.isdigit() for c in path.iterdir()):
-        raise SystemExit(f"--run {run}: a training run without any checkpoint yet (no step folder); train it first")
+        raise SystemExit(f"--run {run}: a training run without any checkpoint yet (no step folder, no exported "
+                         f"{WEIGHTS_DIR}/{WEIGHTS_INDEX}); train it first")
 
 
 def load_trials(a) -> tuple[list[dict], str]:

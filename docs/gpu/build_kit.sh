@@ -6,8 +6,8 @@
 #
 # .whl         cp312 wheels the device image lacks (docs/gpu/kit_wheels.txt, one version each)
 # .gl          libglvnd/libEGL debs (unpacked there only if the device has no libEGL.so.1)
-# .gpu_assets  minimal copies of the asset packages (docs/gpu/kit_asset_files.txt, copied from this
-#              machine's site-packages: only the meshes and modules robots/ reads) and run_kit.sh
+# .gpu_assets  assets.tar.xz: minimal copies of the asset packages (docs/gpu/kit_asset_files.txt, copied
+#              from this machine's site-packages: only the meshes and modules robots/ reads), and run_kit.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 GITDIR=$(git rev-parse --git-dir)
@@ -29,11 +29,11 @@ o='-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp
 apt-get $o update -qq
 (cd .gl && apt-get $o download -qq libvulkan1 libegl1 libglvnd0 libopengl0 libgl1 libglx0 libgles2)
 
-rm -rf .gpu_assets && mkdir -p .gpu_assets
+rm -rf .gpu_assets /tmp/kit_assets && mkdir -p .gpu_assets /tmp/kit_assets
 python3 - <<'PY'
 import importlib.util, shutil
 from pathlib import Path
-dst = Path(".gpu_assets")
+dst = Path("/tmp/kit_assets")
 for rel in Path("docs/gpu/kit_asset_files.txt").read_text().split():
     pkg = rel.split("/", 1)[0]
     spec = importlib.util.find_spec(pkg)
@@ -43,5 +43,7 @@ for rel in Path("docs/gpu/kit_asset_files.txt").read_text().split():
     (dst / rel).parent.mkdir(parents=True, exist_ok=True)
     shutil.copy2(src, dst / rel)
 PY
+# meshes compress ~5x (21 -> 4 MiB): the carry limit is 64 MiB; run_kit.sh unpacks it to /tmp
+tar -cJf .gpu_assets/assets.tar.xz -C /tmp/kit_assets .
 cp docs/gpu/kit_run_kit.sh .gpu_assets/run_kit.sh
 du -sh .whl .gl .gpu_assets

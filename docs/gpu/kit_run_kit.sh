@@ -7,7 +7,7 @@
 #
 # Needs, carried with the repo: .whl (cp312 wheels, installed --no-deps to $SITE), .gl
 # (libglvnd/libEGL debs, unpacked only if the device has no libEGL.so.1), .gpu_assets (minimal
-# copies of the asset packages rtbdata / airo_models / robosuite_models / i2rt). Built by
+# copies of the asset packages rtbdata / airo_models / robosuite_models / i2rt, as assets.tar.xz). Built by
 # docs/gpu/build_kit.sh; cv2 and orbax-checkpoint are the device image's own.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -62,7 +62,8 @@ setup_python() {
   else  # no pip in that interpreter: a wheel is a zip; unpack it (no scripts needed here)
     "$PY" -c "import sys, zipfile; [zipfile.ZipFile(w).extractall(sys.argv[1]) for w in sys.argv[2:]]" "$SITE" "$KIT_WHL"/*.whl || return 1
   fi
-  export PYTHONPATH=$SITE:$ROOT/.gpu_assets:$ROOT  # cv2 and orbax: the device image's own
+  rm -rf /tmp/kit_assets && mkdir -p /tmp/kit_assets && tar -xJf .gpu_assets/assets.tar.xz -C /tmp/kit_assets || return 1
+  export PYTHONPATH=$SITE:/tmp/kit_assets:$ROOT  # cv2 and orbax: the device image's own
   local m  # a carried wheel built for another jax than the image's (seen 2026-12-22: flax 0.12.8 on jax 0.11.2): use the image's
   for m in flax optax; do
     local probe="import $m"; [ "$m" = flax ] && probe="from flax import nnx"
@@ -75,7 +76,7 @@ setup_python() {
 import importlib, importlib.util, os, sys
 print("python", sys.version.split()[0], sys.executable)
 for m in ("numpy", "scipy", "jax", "jaxlib", "mujoco", "flax", "optax", "trimesh", "websockets", "openpi_client", "PIL",
-          "sentencepiece", "cv2", "orbax.checkpoint", "can"):
+          "sentencepiece", "cv2", "orbax.checkpoint", "can", "pydantic"):
     try:
         mod = importlib.import_module(m)
         print(f"  {m:16s} {str(getattr(mod, '__version__', '?')):24s} {os.path.dirname(str(getattr(mod, '__file__', None)))}")
@@ -83,7 +84,7 @@ for m in ("numpy", "scipy", "jax", "jaxlib", "mujoco", "flax", "optax", "trimesh
         print(f"  {m:16s} MISSING: {type(e).__name__}: {e}")
 import jax
 print("jax devices", jax.devices())
-root = os.path.join(os.getcwd(), ".gpu_assets")
+root = "/tmp/kit_assets"
 for p in ("rtbdata", "airo_models", "robosuite_models", "i2rt"):
     loc = list(importlib.util.find_spec(p).submodule_search_locations)[0]
     assert loc.startswith(root), (p, loc)

@@ -41,6 +41,9 @@ def test_bad_input_is_refused_before_writing(tmp_path, args, message):
     if "RUN" in args or str(run) in args:
         with pytest.raises(SystemExit, match="without any checkpoint"):
             evaluate.main(args + ["--out", str(out)])
+        (run / "weights").mkdir()  # exported evaluation weights (export_weights.py) are a run too
+        (run / "weights" / "index.json").write_text("{}")
+        evaluate.check_run(str(run))
 
 
 def test_results_tables_resume_and_refusal(tmp_path):
