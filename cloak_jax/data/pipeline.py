@@ -73,6 +73,8 @@ class DataConfig:
     worker_count: int = 0  # grain worker processes (0: in-process)
     frame_cache: str | None = None  # folder of decoded frames (`cloak_jax.data.frame_cache`), built on
     #   first use; None: decode the videos per sample. Same samples either way.
+    state_dropout: float = 0.0  # train split: share of samples whose prompt carries no state tokens (a
+    #   fresh draw per visit, from the sampler's seed: resumable); val: never (deployment sends the state)
 
     def __post_init__(self):
         for name in ("batch_size", "action_horizon", "image_size", "max_token_len", "read_threads"):
@@ -82,6 +84,9 @@ class DataConfig:
             raise ValueError(f"DataConfig.worker_count must be >= 0, got {self.worker_count}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"DataConfig.val_fraction must lie in [0, 1), got {self.val_fraction}")
+        if not 0.0 <= self.state_dropout < 1.0:
+            raise ValueError(f"DataConfig.state_dropout must lie in [0, 1), got {self.state_dropout} (1 would "
+                             f"train a model that never sees the state it is always given at deployment)")
         if self.tokenizer != "byte" and not Path(self.tokenizer).is_file():
             raise FileNotFoundError(f"DataConfig.tokenizer: {self.tokenizer} is neither 'byte' nor a file "
                                     f"(give the path of a SentencePiece tokenizer.model)")
@@ -118,15 +123,31 @@ class FrameSource(grain.sources.RandomAccessDataSource):
                                     prompt=_choice(self.seed, e, t, "prompt"), frames=self.frames)
 
 
+class DropState(grain.transforms.RandomMap):
+    """Per sample, with probability p: mark it to be tokenized without its state (state dropout).
+
+    A model that reads the arm's state in its prompt can predict an expert's next actions from the
+    state alone along most of a demonstration, and then barely looks at the images (docs/sim_benchmark.md,
+    attempt 4). Without the state, only the images say where to go. grain seeds `rng` per record
+    from the sampler's seed, so the draws are reproducible and resume exactly."""
+
+    def __init__(self, p: float):
+        self.p = float(p)
+
+    def random_map(self, s: dict, rng: np.random.Generator) -> dict:
+        return {**s, "drop_state": bool(rng.random() < self.p)}
+
+
 class ToModelInputs(grain.transforms.Map):
-    """Per sample: normalize state/actions, tokenize prompt + discretized state, keep raw qpos."""
+    """Per sample: normalize state/actions, tokenize prompt + discretized state (the prompt alone if
+    `DropState` marked it), keep raw qpos."""
 
     def __init__(self, stats: nrm.NormStats, tokenizer: PromptTokenizer):
         self.stats, self.tokenizer = stats, tokenizer
 
     def map(self, s: dict) -> dict:
         state = nrm.normalize(s["state"], self.stats["state"])
-        tokens, mask = self.tokenizer.tokenize(s["prompt"], state)
+        tokens, mask = self.tokenizer.tokenize(s["prompt"], None if s.get("drop_state") else state)
         qpos = np.asarray(s["state"], np.float32).copy()
         qpos[7] = np.clip(qpos[7], 0.0, 1.0)
         return {"wrist": s["wrist"], "exterior": s["exterior"], "state": state,
@@ -299,7 +320,8 @@ def make_loader(config: DataConfig, split: str = "train", *, shuffle: bool | Non
     shard = grain.sharding.ShardOptions(shard_index=shard_index, shard_count=shard_count, drop_remainder=True)
     sampler = grain.samplers.IndexSampler(num_records=n, shard_options=shard, shuffle=shuffle,
                                           num_epochs=num_epochs, seed=config.seed)
-    ops = [ToModelInputs(stats, make_tokenizer(config)),
+    drop = [DropState(config.state_dropout)] if split == "train" and config.state_dropout > 0 else []
+    ops = [*drop, ToModelInputs(stats, make_tokenizer(config)),
            grain.transforms.Batch(batch_size=per_process, drop_remainder=drop_remainder),
            LetterboxImages(config.image_size)]
     read = grain.ReadOptions(num_threads=config.read_threads, prefetch_buffer_size=2 * per_process)

@@ -67,6 +67,8 @@ class TrainConfig:
     data_read_threads: int = 8  # grain reader threads (video decoding)
     frame_cache: str | None = None  # decoded-frame folder (cloak_jax.data.frame_cache), built on first use;
     #   None: decode videos per sample (same batches either way)
+    state_dropout: float = 0.0  # share of training samples whose prompt carries no state tokens, so the
+    #   model has to read the images (cloak_jax.data.pipeline.DropState); deployment always sends the state
     batch_size: int = 4  # global batch (split over every device of the mesh)
     num_val_batches: int = 2  # batches per validation (the same batches every time)
     toy_episodes: int = 8  # toy source only: episodes to generate

@@ -98,6 +98,32 @@ def test_tokens_hold_prompt_and_discretized_state(config):
         assert tok.decode(b["tokens"][i, 1:n]) == expect
 
 
+def test_state_dropout_drops_the_state_tokens_of_a_share_of_train_samples(config):
+    tok = ByteTokenizer()
+    cfg = dataclasses.replace(config, state_dropout=0.5)
+    it = iter(make_loader(cfg))
+    batches = take(it, 30)  # two epochs of the 60 train frames
+    state = it.get_state()
+    visits = {}  # (episode, frame) -> dropped at each visit
+    for b in batches:
+        for i in range(len(b["tokens"])):
+            n = int(b["token_mask"][i].sum())
+            text = tok.decode(b["tokens"][i, 1:n])
+            e, t = int(b["episode_index"][i]), int(b["frame_index"][i])
+            assert text.startswith(f"Task: task number {e}")  # the prompt always stays
+            visits.setdefault((e, t), []).append("State:" not in text)
+    dropped = [d for v in visits.values() for d in v]
+    assert 0.3 < np.mean(dropped) < 0.7, np.mean(dropped)
+    assert any(len(set(v)) == 2 for v in visits.values())  # a fresh draw per visit, not a fixed subset
+    again = iter(make_loader(cfg))  # resume: the same draws
+    again.set_state(state)
+    np.testing.assert_array_equal(next(it)["tokens"], next(again)["tokens"])
+    for b in take(iter(make_loader(cfg, "val")), 2):  # validation = deployment: the state is always there
+        assert all("State:" in tok.decode(x) for x in b["tokens"])
+    with pytest.raises(ValueError, match="state_dropout must lie in"):
+        dataclasses.replace(config, state_dropout=1.0)
+
+
 def test_resume_gives_the_same_next_batches(config):
     it = iter(make_loader(config))
     take(it, 3)
