@@ -204,6 +204,20 @@ bench_eval() {
   done
 }
 
+bench_probe() {  # how much each variant's chunks depend on its images (docs/sim/open_loop_check.py)
+  local v d=out/data/probe_s1
+  [ -f "$d/meta/info.json" ] || JAX_PLATFORMS=cpu "$PY" experiments/make_dataset.py --sim 2 --seed 1 --out "$d" \
+    --workers 8 2>&1 | tail -1
+  for v in $KIT_VARIANTS; do
+    local run="out/train/sim_$v"
+    log "open-loop probe $run (own images, then another episode's)"
+    XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_PROBE_S:-150}" "$PY" \
+      docs/sim/open_loop_check.py --run "$run" --data "$d" --every 3 2>&1 | grep -v Warn | tail -4
+    XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_PROBE_S:-150}" "$PY" \
+      docs/sim/open_loop_check.py --run "$run" --data "$d" --every 3 --swap 2>&1 | grep -v Warn | tail -4
+  done
+}
+
 bench_pack() {  # what comes back: <= 8 files of <= 16 MiB (log.txt is the 1st)
   local v
   mkdir -p /tmp/pack && rm -rf /tmp/pack/*
