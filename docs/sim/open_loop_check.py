@@ -43,23 +43,24 @@ def main() -> None:
     for root in a.data:
         eps = open_episodes(DataConfig(root=str(root), action_horizon=H))
         rows = []  # (t, arm err, grip err)
-        kept = [int(e) for split in ("train", "val") for e in eps.episodes(split)]
-        for i, e in enumerate(kept):
-            if True:
-                n = eps.episode(int(e))["length"]
-                policy.reset(seed=int(e))
-                for t in range(0, n, a.every):
-                    s = eps.sample(int(e), t)
-                    if a.swap:  # the same task's next episode (tasks are interleaved: 4 apart)
-                        o = kept[(i + 4) % len(kept)]
-                        s |= {k: v for k, v in eps.sample(o, min(t, eps.episode(o)["length"] - 1)).items()
-                              if k in ("wrist", "exterior")}
-                    q = np.asarray(source.qpos(s["state"][:7], float(np.clip(s["state"][7], 0, 1))))
-                    out = policy.infer({"wrist": s["wrist"], "exterior": s["exterior"], "qpos": q,
-                                        "prompt": s["prompt"]})
-                    k = a.horizon
-                    err = np.abs(out.source_actions[:k] - s["actions"][:k])
-                    rows.append((t, float(err[:, :7].mean()), float(err[:, 7].mean())))
+        kept = sorted(int(e) for split in ("train", "val") for e in eps.episodes(split))
+        for e in kept:
+            n = eps.episode(e)["length"]
+            policy.reset(seed=e)
+            # --swap: the next kept episode of the same task (make_dataset --sim interleaves the tasks)
+            other = next((o for o in kept[kept.index(e) + 1:] + kept if o != e and o % 4 == e % 4), None)
+            if a.swap and other is None:
+                raise SystemExit(f"{root}: episode {e} is its task's only kept episode; --swap needs two per task")
+            other = other if a.swap else None
+            for t in range(0, n, a.every):
+                s = eps.sample(e, t)
+                if other is not None:
+                    s |= {k: v for k, v in eps.sample(other, min(t, eps.episode(other)["length"] - 1)).items()
+                          if k in ("wrist", "exterior")}
+                q = np.asarray(source.qpos(s["state"][:7], float(np.clip(s["state"][7], 0, 1))))
+                out = policy.infer({"wrist": s["wrist"], "exterior": s["exterior"], "qpos": q, "prompt": s["prompt"]})
+                err = np.abs(out.source_actions[: a.horizon] - s["actions"][: a.horizon])
+                rows.append((t, float(err[:, :7].mean()), float(err[:, 7].mean())))
         r = np.asarray(rows)
         print(f"{root}: {len(r)} frames of {eps.report.summary()}{' (images of another episode)' if a.swap else ''}")
         for lo, hi in BUCKETS:
