@@ -56,6 +56,7 @@ class RunSpec:
     wrist_src_hw: tuple[int, int]  # wrist frame size before letterboxing, px
     mask_dilate_px: int  # dilation of rendered masks, px of the letterboxed frame
     checkpoint_dir: str  # the run's directory
+    state_dropout: float = 0.0  # share of training prompts without the state (Policy(state_tokens=False) needs > 0)
 
     @classmethod
     def of(cls, config) -> RunSpec:

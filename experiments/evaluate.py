@@ -74,6 +74,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--batch", type=int, default=1, help="environments in lockstep per process, one batched "
                    "policy call for all (a trained run: one Policy.infer_batch, padded to this many rows)")
     p.add_argument("--no-filmstrips", action="store_true", help="skip the filmstrip PNGs")
+    p.add_argument("--no-state", action="store_true", help="a trained run's prompts without the state "
+                   "(Policy(state_tokens=False); only for a run trained with --state-dropout p > 0)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true", help="continue a killed run in --out (same run only)")
     g.add_argument("--overwrite", action="store_true", help="delete --out's results first")
@@ -115,7 +117,7 @@ def load_trials(a) -> tuple[list[dict], str]:
     return ts, name
 
 
-def _policy(run: str, emb, horizon: int, batch: int = 1):
+def _policy(run: str, emb, horizon: int, batch: int = 1, state_tokens: bool = True):
     from cloak_jax.sim.env import mount_pose
     from cloak_jax.sim.policies import Oracle, Still
 
@@ -128,10 +130,11 @@ def _policy(run: str, emb, horizon: int, batch: int = 1):
     from cloak_jax.policy import Policy  # deployment code; the sim never imports training
 
     T = mount_pose(emb)
-    return Policy.load(run, emb, T_src_trg=None if np.allclose(T, np.eye(4)) else T, pad_batch=batch)
+    return Policy.load(run, emb, T_src_trg=None if np.allclose(T, np.eye(4)) else T, pad_batch=batch,
+                       state_tokens=state_tokens)
 
 
-def _batched(run: str, emb, horizon: int, n: int, batch: int, cache: dict):
+def _batched(run: str, emb, horizon: int, n: int, batch: int, cache: dict, state_tokens: bool = True):
     """A policy with the batched protocol (`cloak_jax.sim.rollout`) for n <= batch environments of
     `emb`: the reference policies as independent copies (cheap), a trained run as one `Policy`
     (built once per embodiment, its batched calls padded to `batch` rows: one compile)."""
@@ -144,7 +147,7 @@ def _batched(run: str, emb, horizon: int, n: int, batch: int, cache: dict):
             pool.append(_policy(run, emb, horizon))
         return Batch(pool[:n])
     if key not in cache:
-        cache[key] = _policy(run, emb, horizon, batch)
+        cache[key] = _policy(run, emb, horizon, batch, state_tokens)
     return cache[key]
 
 
@@ -171,7 +174,8 @@ def run_jobs(jobs: list[tuple[str, dict, bool]], spec: dict, out: Path, put) -> 
     for group in groups(jobs, spec["batch"]):
         name = group[0][0]
         emb = robots.load(name)
-        policy = _batched(spec["run"], emb, spec["horizon"], len(group), spec["batch"], cache)
+        policy = _batched(spec["run"], emb, spec["horizon"], len(group), spec["batch"], cache,
+                          spec.get("state_tokens", True))
         envs = [SimEnv(emb, trial) for _, trial, _ in group]
         try:
             recs = run_batch(envs, policy, spec["horizon"], spec["max_steps"], keyframes=[f for *_, f in group])
@@ -259,6 +263,14 @@ def main(argv=None) -> None:
     except ValueError as e:
         raise SystemExit(str(e)) from None
     check_run(a.run)
+    if a.no_state:
+        if a.run in REFERENCE:
+            raise SystemExit(f"--no-state is for a trained run, not {a.run!r}")
+        from cloak_jax.runs import read_run
+
+        if not read_run(a.run).state_dropout > 0:
+            raise SystemExit(f"--no-state: {a.run} trained with state_dropout = 0, so it never saw a prompt "
+                             f"without its state; drop --no-state, or train with --state-dropout p > 0")
     if a.horizon < 1 or a.max_steps < 1 or a.batch < 1:
         raise SystemExit("--horizon, --max-steps and --batch must be >= 1")
     trials, trials_name = load_trials(a)
@@ -266,6 +278,8 @@ def main(argv=None) -> None:
     manifest = {"method": method, "run": a.run if a.run in REFERENCE else str(Path(a.run).resolve()),
                 "trials": trials_name, "trial_version": trials_mod.VERSION, "trials_per_task": a.trials_per_task,
                 "horizon": a.horizon, "max_steps": a.max_steps}
+    if a.no_state:  # (absent otherwise: earlier manifests still match on --resume)
+        manifest["state_tokens"] = False
     records = prepare_out(out, manifest, a)
     if a.overwrite and out.exists():
         for f in (RESULTS, MANIFEST, "table.md", "table.csv", "bars.png"):
@@ -280,7 +294,8 @@ def main(argv=None) -> None:
         first.setdefault(t["task"], t["id"])
     jobs = [(e, t, not a.no_filmstrips and t["id"] == first[t["task"]]) for e in embs for t in trials
             if (e, t["id"]) not in done]
-    spec = {"run": a.run, "horizon": a.horizon, "max_steps": a.max_steps, "method": method, "batch": a.batch}
+    spec = {"run": a.run, "horizon": a.horizon, "max_steps": a.max_steps, "method": method, "batch": a.batch,
+            "state_tokens": not a.no_state}
     print(f"{method}: {len(jobs)} trials to run ({len(done)} done) on {', '.join(embs)}; results in {out}")
 
     from tqdm import tqdm

@@ -212,6 +212,37 @@ def test_bad_observations_and_options_are_named(run_dir):
             Policy.load(path, "yam")
 
 
+def test_state_tokens_false_prompts_without_the_state_and_only_for_a_state_dropout_run(run_dir):
+    """On the source the wrist mask depends only on the gripper, so with the same images, prompt,
+    g and seed, two arm poses give one chunk without state tokens and two chunks with them."""
+    import dataclasses
+
+    from cloak_jax import runs
+    from cloak_jax.data.normalization import stats_from_json
+
+    path, _, _ = run_dir
+    spec = runs.read_run(path)
+    assert spec.state_dropout == 0.0
+    with pytest.raises(ValueError, match="never saw a prompt without its state"):
+        Policy.load(path, "franka_robotiq", state_tokens=False)
+    graphdef, params, extra, _ = runs.load_checkpoint(spec)
+    stats = stats_from_json(extra["norm_stats"])
+    dropped = dataclasses.replace(spec, state_dropout=0.5)
+    rs = np.random.default_rng(5)
+    src = robots.load("franka_robotiq")
+    base = _obs(rs, None)
+    poses = [src.qpos(src.arm_home() + d, 0.4) for d in (0.0, 0.3)]
+    chunks = {}
+    for state_tokens in (True, False):
+        pol = Policy(dropped, graphdef, params, stats, "franka_robotiq", state_tokens=state_tokens)
+        chunks[state_tokens] = []
+        for q in poses:
+            pol.reset(seed=0)
+            chunks[state_tokens].append(pol.infer(dict(base, qpos=np.asarray(q))).source_actions)
+    np.testing.assert_allclose(chunks[False][0], chunks[False][1], atol=1e-6)
+    assert np.abs(chunks[True][0] - chunks[True][1]).max() > 1e-3
+
+
 def test_a_chunk_that_jumps_is_resolved_unchained_and_the_better_solve_returned(run_dir):
     """A chained src2trg whose worst step is over max_chunk_tip_err (5 cm) is not returned
     silently: the chunk is re-solved with every step from the current qpos, the solve with the

@@ -160,7 +160,8 @@ class Policy:
                  T_ee_cam: Float[Array, "4 4"] | None = None, K: Float[Array, "3 3"] | None = None,
                  T_src_trg: Float[Array, "4 4"] | None = None, num_steps: int | None = None, seed: int = 0,
                  tokenizer: str | None = None, retarget_options: dict[str, Any] | None = None,
-                 max_chunk_tip_err: float = MAX_CHUNK_TIP_ERR, pad_batch: int | None = None):
+                 max_chunk_tip_err: float = MAX_CHUNK_TIP_ERR, pad_batch: int | None = None,
+                 state_tokens: bool = True):
         """config: the run's `RunSpec` (`cloak_jax.runs.read_run`) or its TrainConfig (any object with
         the RunSpec's fields); (graphdef, params): its model; norm_stats: the statistics it
         trained with. target: the robot it runs on (name or Embodiment). T_ee_cam: the target's
@@ -174,7 +175,10 @@ class Policy:
         max_chunk_tip_err: m; a chained chunk whose worst step's tip residual exceeds it is re-solved
         unchained and the better of the two returned (module docstring; inf: never).
         pad_batch: `infer_batch` runs its pieces on at least this many rows (None: the n of
-        `reset_batch`), so batches of up to that many environments compile once."""
+        `reset_batch`), so batches of up to that many environments compile once.
+        state_tokens: False sends the model prompts without the state (as the share `state_dropout`
+        of its training samples were); only for a run trained with state_dropout > 0. The state is
+        still read for retargeting."""
         config = RunSpec.of(config)
         self.config = config
         self.model_config = config.model_config()
@@ -219,6 +223,11 @@ class Policy:
         if pad_batch is not None and int(pad_batch) < 1:
             raise ValueError(f"pad_batch must be >= 1 rows (None: the n of reset_batch), got {pad_batch}")
         self.pad_batch = None if pad_batch is None else int(pad_batch)
+        if not state_tokens and not config.state_dropout > 0:
+            raise ValueError(f"state_tokens=False, but this run trained with state_dropout = "
+                             f"{config.state_dropout}: it never saw a prompt without its state. "
+                             f"Deploy it with state_tokens=True, or train with --state-dropout p > 0")
+        self.state_tokens = bool(state_tokens)
         self._sides = (retarget.side(self.source), retarget.side(self.target))  # two tips each, or a clear error
         self.renderer = None if self.variant == "nomask" else raster.mask_renderer(self.target)
         self.params = params
@@ -348,8 +357,8 @@ class Policy:
 
     def _tokens(self, prompts: list[str], states: list[np.ndarray]) -> tuple[jax.Array, jax.Array]:
         """Prompt + normalized state tokens [b, l] and their mask [b, l]."""
-        toks, masks = zip(*(self.tokenizer.tokenize(p, nrm.normalize(s, self.stats["state"]))
-                            for p, s in zip(prompts, states)))
+        toks, masks = zip(*(self.tokenizer.tokenize(p, nrm.normalize(s, self.stats["state"]) if self.state_tokens
+                                                    else None) for p, s in zip(prompts, states)))
         return jnp.asarray(np.stack(toks)), jnp.asarray(np.stack(masks))
 
     def _source_chunk(self, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -35,10 +35,12 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=8, help="compare the first k actions of each chunk (executed)")
     p.add_argument("--swap", action="store_true",
                    help="feed each frame with the images of the next episode (same t): does the chunk depend on them?")
+    p.add_argument("--no-state", action="store_true",
+                   help="prompts without the state (a run trained with --state-dropout p > 0)")
     a = p.parse_args()
     spec = read_run(a.run)
     source = robots.load("franka_robotiq")
-    policy = factory.load(a.run, source)
+    policy = factory.load(a.run, source, state_tokens=not a.no_state)
     H = spec.model_config().action_horizon
     for root in a.data:
         eps = open_episodes(DataConfig(root=str(root), action_horizon=H))
@@ -62,7 +64,8 @@ def main() -> None:
                 err = np.abs(out.source_actions[: a.horizon] - s["actions"][: a.horizon])
                 rows.append((t, float(err[:, :7].mean()), float(err[:, 7].mean())))
         r = np.asarray(rows)
-        print(f"{root}: {len(r)} frames of {eps.report.summary()}{' (images of another episode)' if a.swap else ''}")
+        print(f"{root}: {len(r)} frames of {eps.report.summary()}{' (images of another episode)' if a.swap else ''}"
+              f"{' (no state tokens)' if a.no_state else ''}")
         for lo, hi in BUCKETS:
             m = (r[:, 0] >= lo) & (r[:, 0] < hi)
             if m.any():
