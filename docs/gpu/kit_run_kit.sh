@@ -76,7 +76,7 @@ setup_python() {
 import importlib, importlib.util, os, sys
 print("python", sys.version.split()[0], sys.executable)
 for m in ("numpy", "scipy", "jax", "jaxlib", "mujoco", "flax", "optax", "trimesh", "websockets", "openpi_client", "PIL",
-          "sentencepiece", "cv2", "orbax.checkpoint", "can", "pydantic"):
+          "sentencepiece", "cv2", "orbax.checkpoint", "can", "pydantic", "crcmod", "wrapt", "cffi"):
     try:
         mod = importlib.import_module(m)
         print(f"  {m:16s} {str(getattr(mod, '__version__', '?')):24s} {os.path.dirname(str(getattr(mod, '__file__', None)))}")
@@ -89,6 +89,11 @@ for p in ("rtbdata", "airo_models", "robosuite_models", "i2rt"):
     loc = list(importlib.util.find_spec(p).submodule_search_locations)[0]
     assert loc.startswith(root), (p, loc)
     print("asset package", p, "->", loc)
+try:  # the YAM's description (cloak_jax.robots.compose): i2rt's import chain, the kit's weakest link
+    from i2rt.robots.utils import combine_arm_and_gripper_xml  # noqa: F401
+    print("  i2rt.robots.utils imports (the YAM can be built)")
+except Exception as e:
+    print(f"  i2rt.robots.utils MISSING: {type(e).__name__}: {e} (add its wheel to docs/gpu/kit_wheels.txt)")
 EOF
 }
 
