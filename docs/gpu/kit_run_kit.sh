@@ -175,70 +175,85 @@ PY
   du -sh "$KIT_DATA" "$KIT_DATA/frame_cache"
 }
 
+# KIT_RUNS: ';'-separated runs "name config [train.py args]", trained side by side, each in out/train/<name>
+# (default: "sim_<v> sim_<v>" per KIT_VARIANTS entry). A sweep, e.g. with the data's split kept:
+#   KIT_RUNS="sim_cloak sim_cloak; dbg_cloak debug_cloak --dataset-dir out/data/sim_tasks --no-make-fixture ..."
+KIT_RUNS=${KIT_RUNS:-}
+runs_list() {
+  if [ -n "$KIT_RUNS" ]; then echo "$KIT_RUNS" | tr ';' '\n' | sed -e 's/^ *//' -e '/^$/d'
+  else local v; for v in $KIT_VARIANTS; do echo "sim_$v sim_$v"; done; fi
+}
+run_names() { runs_list | awk '{print $1}'; }
+
 bench_train() {
-  local v n=0 pids=()
+  local name config args n pids=()
   if [ -n "${KIT_DEADLINE_S:-}" ]; then  # whole-call budget: train until KIT_DEADLINE_S after the kit started
     local left=$((KIT_DEADLINE_S - SECONDS - 20))
     [ "$left" -lt "$KIT_TRAIN_S" ] && KIT_TRAIN_S=$left
     [ "$KIT_TRAIN_S" -lt 30 ] && { log "no time left to train ($KIT_TRAIN_S s)"; return 1; }
   fi
-  for v in $KIT_VARIANTS; do n=$((n + 1)); done
+  n=$(runs_list | wc -l)
   local frac; frac=$(python3 -c "print(round(0.9 / $n, 2))")
-  for v in $KIT_VARIANTS; do
-    local resume=""; [ -d "out/train/sim_$v" ] && resume="--resume"
-    log "train sim_$v $resume (mem fraction $frac, $KIT_TRAIN_S s)"
+  while read -r name config args; do
+    local resume=""; [ -d "out/train/$name" ] && resume="--resume"
+    log "train $name: --config $config $args $KIT_TRAIN_ARGS $resume (mem fraction $frac, $KIT_TRAIN_S s)"
+    # shellcheck disable=SC2086  # word splitting of the argument strings is wanted
     XLA_PYTHON_CLIENT_MEM_FRACTION=$frac JAX_PLATFORMS=$KIT_PLATFORM timeout "$KIT_TRAIN_S" "$PY" experiments/train.py \
-      --config "sim_$v" $resume --no-progress $KIT_TRAIN_ARGS > "$OUT/train_$v.log" 2>&1 &
+      --config "$config" --checkpoint-dir "out/train/$name" $resume --no-progress $args $KIT_TRAIN_ARGS \
+      > "$OUT/train_$name.log" 2>&1 < /dev/null &
     pids+=($!)
-  done
+  done < <(runs_list)
   for p in "${pids[@]}"; do wait "$p"; done
-  for v in $KIT_VARIANTS; do
-    log "sim_$v: $(ls out/train/sim_$v 2>/dev/null | tr '\n' ' ')"
-    tail -3 "out/train/sim_$v/metrics.jsonl" 2>/dev/null
-    tail -2 "$OUT/train_$v.log"
+  for name in $(run_names); do
+    log "$name: $(ls out/train/$name 2>/dev/null | tr '\n' ' ')"
+    tail -3 "out/train/$name/metrics.jsonl" 2>/dev/null
+    tail -2 "$OUT/train_$name.log"
   done
 }
 
 bench_eval() {
-  local v
-  for v in $KIT_VARIANTS; do
-    log "evaluate sim_$v: $KIT_EVAL_ARGS"
-    XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=$KIT_PLATFORM timeout "$KIT_EVAL_S" "$PY" experiments/evaluate.py --run "out/train/sim_$v" \
-      --out "out/eval/sim_$v" --overwrite $KIT_EVAL_ARGS || log "evaluate sim_$v rc $?"
-    cat "out/eval/sim_$v/table.md" 2>/dev/null
+  local name
+  for name in $(run_names); do
+    log "evaluate $name: $KIT_EVAL_ARGS"
+    XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=$KIT_PLATFORM timeout "$KIT_EVAL_S" "$PY" experiments/evaluate.py --run "out/train/$name" \
+      --out "out/eval/$name" --overwrite $KIT_EVAL_ARGS || log "evaluate $name rc $?"
+    cat "out/eval/$name/table.md" 2>/dev/null
   done
 }
 
-bench_probe() {  # how much each variant's chunks depend on its images (docs/sim/open_loop_check.py)
-  local v d=out/data/probe_s1
+bench_probe() {  # how much each run's chunks depend on its images and state (docs/sim/open_loop_check.py)
+  local name d=out/data/probe_s1 f
   [ -f "$d/meta/info.json" ] || JAX_PLATFORMS=cpu "$PY" experiments/make_dataset.py --sim 2 --seed 1 --out "$d" \
     --workers 8 2>&1 | tail -1
-  for v in $KIT_VARIANTS; do
-    local run="out/train/sim_$v"
-    log "open-loop probe $run (own images, then another episode's)"
-    XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_PROBE_S:-150}" "$PY" \
-      docs/sim/open_loop_check.py --run "$run" --data "$d" --every 3 2>&1 | grep -v Warn | tail -4
-    XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_PROBE_S:-150}" "$PY" \
-      docs/sim/open_loop_check.py --run "$run" --data "$d" --every 3 --swap 2>&1 | grep -v Warn | tail -4
+  for name in $(run_names); do
+    local run="out/train/$name" flags=("" "--swap")
+    JAX_PLATFORMS=cpu "$PY" -c "import sys; from cloak_jax.runs import read_run; sys.exit(read_run(sys.argv[1]).state_dropout > 0)" \
+      "$run" 2>/dev/null || flags+=("--no-state" "--no-state --swap")  # a state_dropout run: also without its state
+    for f in "${flags[@]}"; do
+      log "open-loop probe $run $f"
+      # shellcheck disable=SC2086
+      XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_PROBE_S:-150}" "$PY" \
+        docs/sim/open_loop_check.py --run "$run" --data "$d" --every 3 $f 2>&1 | grep -v Warn | tail -4
+    done
   done
 }
 
 bench_pack() {  # what comes back: <= 8 files of <= 16 MiB (log.txt is the 1st)
-  local v
+  local name
   mkdir -p /tmp/pack && rm -rf /tmp/pack/*
-  for v in $KIT_VARIANTS; do
-    cp "out/train/sim_$v/metrics.jsonl" "/tmp/pack/metrics_$v.jsonl" 2>/dev/null
-    cp "out/eval/sim_$v/results.jsonl" "/tmp/pack/eval_$v.jsonl" 2>/dev/null
-    cp "out/eval/sim_$v/table.md" "/tmp/pack/eval_table_$v.md" 2>/dev/null
-    [ -d "out/eval/sim_$v/filmstrips" ] && cp -r "out/eval/sim_$v/filmstrips" "/tmp/pack/filmstrips_$v"
-    cp "out/train/sim_$v/loss.png" "/tmp/pack/loss_$v.png" 2>/dev/null
-    mv "$OUT/train_$v.log" /tmp/pack/ 2>/dev/null
+  for name in $(run_names); do
+    cp "out/train/$name/metrics.jsonl" "/tmp/pack/metrics_$name.jsonl" 2>/dev/null
+    cp "out/eval/$name/results.jsonl" "/tmp/pack/eval_$name.jsonl" 2>/dev/null
+    cp "out/eval/$name/table.md" "/tmp/pack/eval_table_$name.md" 2>/dev/null
+    [ -d "out/eval/$name/filmstrips" ] && cp -r "out/eval/$name/filmstrips" "/tmp/pack/filmstrips_$name"
+    cp "out/train/$name/loss.png" "/tmp/pack/loss_$name.png" 2>/dev/null
+    mv "$OUT/train_$name.log" /tmp/pack/ 2>/dev/null
   done
   tar -czf "$OUT/logs.tgz" -C /tmp/pack .
-  if [ -n "${KIT_EXPORT:-}" ]; then  # evaluation weights: run.json + bf16 shards, one tar per variant, split
-    for v in $KIT_VARIANTS; do
-      JAX_PLATFORMS=cpu "$PY" experiments/export_weights.py --run "out/train/sim_$v" --out "out/export/sim_$v" || continue
-      tar -cf - -C out/export "sim_$v" | split -b 15M -d - "$OUT/weights_$v.tar."
+  if [ -n "${KIT_EXPORT:-}" ]; then  # evaluation weights: run.json + bf16 shards, one tar per run, split
+    for name in ${KIT_EXPORT_RUNS:-$(run_names)}; do
+      JAX_PLATFORMS=cpu "$PY" experiments/export_weights.py --run "out/train/$name" --out "out/export/$name" || continue
+      tar -cf - -C out/export "$name" | split -b 15M -d - "$OUT/weights_$name.tar."
     done
   fi
   ls -la "$OUT"
