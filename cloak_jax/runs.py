@@ -38,7 +38,8 @@ CHECKPOINT_ITEMS = ("state", "data", "extra")  # the items of a <dir>/<step> che
 
 # Fields added to TrainConfig after runs were written, with the value those runs implicitly had
 # (a run.json without the field ran so; resuming it needs the same value, not the new default).
-ADDED_FIELDS: dict[str, Any] = {"tokenizer": "byte", "image_augment": False, "norm_stats": None, "state_dropout": 0.0}
+ADDED_FIELDS: dict[str, Any] = {"tokenizer": "byte", "image_augment": False, "norm_stats": None, "state_dropout": 0.0,
+                                 "action_horizon": None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +57,7 @@ class RunSpec:
     wrist_src_hw: tuple[int, int]  # wrist frame size before letterboxing, px
     mask_dilate_px: int  # dilation of rendered masks, px of the letterboxed frame
     checkpoint_dir: str  # the run's directory
+    action_horizon: int | None = None  # the model's chunk length override
     state_dropout: float = 0.0  # share of training prompts without the state (Policy(state_tokens=False) needs > 0)
 
     @classmethod
@@ -79,11 +81,11 @@ class RunSpec:
 
 def model_config(config):
     """The `cloak_jax.model.ModelConfig` named by `config.model`, with its compute_dtype / remat /
-    max_token_len overrides (those that are not None)."""
+    max_token_len / action_horizon overrides (those that are not None)."""
     from cloak_jax.model import get_config as get_model_config
 
     cfg = get_model_config(config.model)
-    over = {k: getattr(config, k) for k in ("compute_dtype", "remat", "max_token_len") if getattr(config, k) is not None}
+    over = {k: getattr(config, k) for k in ("compute_dtype", "remat", "max_token_len", "action_horizon") if getattr(config, k) is not None}
     return cfg.replace(**over) if over else cfg
 
 

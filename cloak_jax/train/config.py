@@ -51,6 +51,8 @@ class TrainConfig:
     compute_dtype: str | None = None  # override the model's compute dtype (float32 | bfloat16); params stay float32
     remat: bool | None = None  # override the model's remat (rematerialize scanned layers in backward)
     max_token_len: int | None = None  # override the model's prompt token budget (must fit the data's prompts)
+    action_horizon: int | None = None  # override the model's chunk length H (<= the data's 16 actions per
+    #   sample, cloak_jax.data.episodes.ACTION_HORIZON)
     init_weights: str | None = None  # openpi pi0.5 params dir (orbax) to start from; None: random init
     tokenizer: str = "byte"  # prompt tokenizer: "byte" (offline, random-init models) or a SentencePiece
     #   .model path; openpi's weights need PaliGemma's (gs://big_vision/paligemma_tokenizer.model)
@@ -123,6 +125,9 @@ class TrainConfig:
             raise ValueError(f"need 0 <= warmup_steps < decay_steps, got {self.warmup_steps}, {self.decay_steps}")
         if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in (0, 1) or None, got {self.ema_decay}")
+        if self.action_horizon is not None and not 1 <= int(self.action_horizon) <= 16:
+            raise ValueError(f"action_horizon must be in 1 .. 16 (the data's actions per sample) or None, "
+                             f"got {self.action_horizon}")
         if self.mask_dilate_px < 0:
             raise ValueError(f"mask_dilate_px must be >= 0, got {self.mask_dilate_px}")
         if self.init_weights and self.tokenizer == "byte":

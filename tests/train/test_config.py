@@ -61,6 +61,9 @@ def test_bad_values_are_named():
         TrainConfig(resume=True, overwrite=True)
     with pytest.raises(ValueError, match="compute_dtype"):
         TrainConfig(compute_dtype="fp16")
+    for h in (0, 17):
+        with pytest.raises(ValueError, match="action_horizon must be in 1 .. 16"):
+            TrainConfig(action_horizon=h)
     with pytest.raises(ValueError, match="paligemma_tokenizer.model"):  # openpi weights + byte ids
         TrainConfig(model="pi05", init_weights="checkpoints/pi05_base/params")
     from cloak_jax.train.loop import make_data
@@ -90,6 +93,24 @@ def test_a_run_written_before_a_field_existed_resumes_with_that_runs_value(tmp_p
     prepare_dir(cfg.replace(image_augment=False))
     with pytest.raises(CheckpointDirError, match="tokenizer: 'byte' -> 'other.model'"):
         prepare_dir(cfg.replace(image_augment=False, tokenizer="other.model"))
+
+
+def test_action_horizon_override_reaches_the_model_and_the_deployed_run(tmp_path):
+    """The override changes the trained model's H, and a run's RunSpec (deployment) builds the
+    same model; a run.json written before the field existed reads as no override."""
+    import json
+
+    from cloak_jax import runs
+    from cloak_jax.train.checkpoint import RUN_FILE, prepare_dir
+
+    cfg = get_config("sim_cloak").replace(action_horizon=4, checkpoint_dir=str(tmp_path / "run"))
+    assert cfg.model_config().action_horizon == 4 and get_config("sim_cloak").model_config().action_horizon == 16
+    prepare_dir(cfg)
+    assert runs.read_run(tmp_path / "run").model_config() == cfg.model_config()
+    run = json.loads((tmp_path / "run" / RUN_FILE).read_text())
+    del run["fingerprint"]["action_horizon"]  # as an older version wrote it
+    (tmp_path / "run" / RUN_FILE).write_text(json.dumps(run))
+    assert runs.read_run(tmp_path / "run").model_config().action_horizon == 16
 
 
 def test_train_cli_typo_names_the_closest_config():
