@@ -24,6 +24,7 @@ QUICK = ["--run", "still", "--embodiments", "franka_robotiq", "--tasks", "pick_p
     (["--run", "still", "--embodiments", "franka_umii"], "Did you mean 'franka_umi'"),
     (["--run", "RUN"], "no run.json"),
     (["--run", "still", "--trials", "OLD"], "version"),
+    (["--run", "still", "--no-state"], "for a trained run"),
 ])
 def test_bad_input_is_refused_before_writing(tmp_path, args, message):
     run = tmp_path / "run"
@@ -44,6 +45,20 @@ def test_bad_input_is_refused_before_writing(tmp_path, args, message):
         (run / "weights").mkdir()  # exported evaluation weights (export_weights.py) are a run too
         (run / "weights" / "index.json").write_text("{}")
         evaluate.check_run(str(run))
+
+
+def test_no_state_is_refused_for_a_run_trained_with_its_state_always(tmp_path):
+    from cloak_jax.train import get_config
+    from cloak_jax.train.checkpoint import prepare_dir
+
+    run = tmp_path / "run"
+    prepare_dir(get_config("debug_cloak").replace(checkpoint_dir=str(run)))  # state_dropout = 0
+    (run / "weights").mkdir()
+    (run / "weights" / "index.json").write_text("{}")
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit, match="trained with state_dropout = 0"):
+        evaluate.main(["--run", str(run), "--no-state", "--out", str(out)])
+    assert not out.exists()
 
 
 def test_results_tables_resume_and_refusal(tmp_path):
