@@ -63,6 +63,8 @@ def _policy(args):
     if args.target == "yam":
         T = retarget.mount_at_home(robots.load(source), robots.load(args.target))
     opts = {"device": args.retarget_device}
+    if args.no_chain:  # every chunk step solved from the current pose in parallel (src2trg chain=False)
+        opts["chain"] = False
     if args.run:
         return Policy.load(args.run, args.target, T_src_trg=T, retarget_options=opts)
     from cloak_jax.train.source import toy_norm_stats
@@ -79,6 +81,8 @@ def main(argv=None) -> None:
     ap.add_argument("--form", default="both", choices=["native", "224", "both"], help="the wrist/exterior frames sent")
     ap.add_argument("--iters", type=int, default=20)
     ap.add_argument("--retarget-device", default=None, help="where retargeting runs, e.g. 'cpu' (default: JAX's default)")
+    ap.add_argument("--no-chain", action="store_true", help="src2trg solves the chunk's steps in parallel from the "
+                    "current pose instead of each from the last (retarget_options chain=False)")
     args = ap.parse_args(argv)
 
     from cloak_jax import retarget
@@ -156,13 +160,15 @@ def main(argv=None) -> None:
     if not policy.same:
         parts["trg2src (state)"] = lambda: policy.source_qpos(q)
         parts["src2trg (chunk)"] = lambda: retarget.src2trg(src, trg, chunk, q[None], T_src_trg=policy.T_src_trg,
-                                                                device=policy.options["device"])
+                                                                device=policy.options["device"],
+                                                                chain=policy.options.get("chain", True))
     inner = {k: _median_ms(f, args.iters) for k, f in parts.items()}
 
     dev = jax.devices()[0]
     print(f"bench_serving: model {args.model if not args.run else args.run}, target {trg.name}, "
           f"{dev.platform} ({dev.device_kind}), client {client_name}, {args.iters} requests per form, "
-          f"policy built in {t_build:.1f} s, retargeting on {policy.options['device'] or 'the default device'}")
+          f"policy built in {t_build:.1f} s, retargeting on {policy.options['device'] or 'the default device'}"
+          f"{', src2trg unchained' if args.no_chain else ''}")
     for form, nbytes, t_first, ms in rows:
         print(f"\n### wrist/exterior frames: {form} ({nbytes / 1e3:.0f} kB request); first request "
               f"(compiles) {t_first:.1f} s")

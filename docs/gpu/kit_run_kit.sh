@@ -110,9 +110,10 @@ bench_serving() {
   for t in $KIT_TARGETS; do
     for d in $KIT_RETARGET_DEVICES; do
       dev=(); [ "$d" != default ] && dev=(--retarget-device "$d")
-      log "bench_serving --model pi05 --target $t --iters $KIT_ITERS ${dev[*]}"
+      log "bench_serving --model pi05 --target $t --iters $KIT_ITERS ${dev[*]} ${KIT_SERVING_ARGS:-}"
+      # shellcheck disable=SC2086  # KIT_SERVING_ARGS: extra bench_serving.py arguments, e.g. --no-chain
       timeout "$KIT_SERVING_TIMEOUT" "$PY" experiments/bench_serving.py --model pi05 --target "$t" --iters "$KIT_ITERS" \
-        ${dev[@]+"${dev[@]}"} || rc=$?
+        ${dev[@]+"${dev[@]}"} ${KIT_SERVING_ARGS:-} || rc=$?
     done
   done
   return $rc
