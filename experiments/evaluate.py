@@ -266,11 +266,13 @@ def main(argv=None) -> None:
     if a.no_state:
         if a.run in REFERENCE:
             raise SystemExit(f"--no-state is for a trained run, not {a.run!r}")
+        from cloak_jax.policy.runtime import check_state_tokens
         from cloak_jax.runs import read_run
 
-        if not read_run(a.run).state_dropout > 0:
-            raise SystemExit(f"--no-state: {a.run} trained with state_dropout = 0, so it never saw a prompt "
-                             f"without its state; drop --no-state, or train with --state-dropout p > 0")
+        try:
+            check_state_tokens(read_run(a.run), False)
+        except ValueError as e:
+            raise SystemExit(f"--no-state: {a.run}: {e}") from None
     if a.horizon < 1 or a.max_steps < 1 or a.batch < 1:
         raise SystemExit("--horizon, --max-steps and --batch must be >= 1")
     trials, trials_name = load_trials(a)

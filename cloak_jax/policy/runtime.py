@@ -153,6 +153,14 @@ class _Episode:
     calls: int = 0
 
 
+def check_state_tokens(spec: RunSpec, state_tokens: bool) -> None:
+    """Prompts without the state only for a run that trained on some (state_dropout > 0)."""
+    if not state_tokens and not spec.state_dropout > 0:
+        raise ValueError(f"state_tokens=False, but this run trained with state_dropout = {spec.state_dropout}: it "
+                         f"never saw a prompt without its state. Deploy it with its state (state_tokens=True, "
+                         f"no --no-state), or train with --state-dropout p > 0")
+
+
 class Policy:
     """A trained run deployed on `target` (module docstring). Build it with `Policy.load`."""
 
@@ -223,10 +231,7 @@ class Policy:
         if pad_batch is not None and int(pad_batch) < 1:
             raise ValueError(f"pad_batch must be >= 1 rows (None: the n of reset_batch), got {pad_batch}")
         self.pad_batch = None if pad_batch is None else int(pad_batch)
-        if not state_tokens and not config.state_dropout > 0:
-            raise ValueError(f"state_tokens=False, but this run trained with state_dropout = "
-                             f"{config.state_dropout}: it never saw a prompt without its state. "
-                             f"Deploy it with state_tokens=True, or train with --state-dropout p > 0")
+        check_state_tokens(config, state_tokens)
         self.state_tokens = bool(state_tokens)
         self._sides = (retarget.side(self.source), retarget.side(self.target))  # two tips each, or a clear error
         self.renderer = None if self.variant == "nomask" else raster.mask_renderer(self.target)
