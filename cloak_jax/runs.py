@@ -79,13 +79,16 @@ class RunSpec:
         return model_config(self)
 
 
+MODEL_OVERRIDES = ("compute_dtype", "remat", "max_token_len", "action_horizon")  # run fields that replace the model's
+
+
 def model_config(config):
     """The `cloak_jax.model.ModelConfig` named by `config.model`, with its compute_dtype / remat /
     max_token_len / action_horizon overrides (those that are not None)."""
     from cloak_jax.model import get_config as get_model_config
 
     cfg = get_model_config(config.model)
-    over = {k: getattr(config, k) for k in ("compute_dtype", "remat", "max_token_len", "action_horizon") if getattr(config, k) is not None}
+    over = {k: getattr(config, k) for k in MODEL_OVERRIDES if getattr(config, k) is not None}
     return cfg.replace(**over) if over else cfg
 
 

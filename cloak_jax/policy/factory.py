@@ -22,7 +22,8 @@ def load(run_dir: str | Path, target: Embodiment | str, *, step: int | None = No
          **kwargs) -> Policy:
     """The run in `run_dir` (a `--checkpoint-dir` of experiments/train.py) on `target`, from its
     latest checkpoint (or `step`), EMA params if the run kept them and `ema`; kwargs: `Policy(...)`
-    (T_ee_cam, K, T_src_trg, num_steps, seed, tokenizer, retarget_options, max_chunk_tip_err, pad_batch, state_tokens)."""
+    (T_ee_cam, K, T_src_trg, num_steps, seed, tokenizer, retarget_options, max_chunk_tip_err, pad_batch,
+    state_tokens)."""
     spec = runs.read_run(run_dir)
     graphdef, params, extra, _ = runs.load_checkpoint(spec, step, ema)
     if "norm_stats" not in extra:
