@@ -39,7 +39,7 @@ CHECKPOINT_ITEMS = ("state", "data", "extra")  # the items of a <dir>/<step> che
 # Fields added to TrainConfig after runs were written, with the value those runs implicitly had
 # (a run.json without the field ran so; resuming it needs the same value, not the new default).
 ADDED_FIELDS: dict[str, Any] = {"tokenizer": "byte", "image_augment": False, "norm_stats": None, "state_dropout": 0.0,
-                                 "action_horizon": None}
+                                 "action_horizon": None, "delta_actions": False}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +59,7 @@ class RunSpec:
     checkpoint_dir: str  # the run's directory
     action_horizon: int | None = None  # the model's chunk length override
     state_dropout: float = 0.0  # share of training prompts without the state (Policy(state_tokens=False) needs > 0)
+    delta_actions: bool = False  # the model's arm actions are relative to the source state (Policy adds it back)
 
     @classmethod
     def of(cls, config) -> RunSpec:

@@ -243,6 +243,38 @@ def test_state_tokens_false_prompts_without_the_state_and_only_for_a_state_dropo
     assert np.abs(chunks[True][0] - chunks[True][1]).max() > 1e-3
 
 
+def test_a_delta_actions_run_adds_the_source_state_back(run_dir):
+    """A delta_actions run's chunk is relative to the state: without state tokens (a state-dropout
+    run) and on the source (whose mask depends only on g), moving the arm by d moves the whole
+    chunk's arm targets by exactly d and leaves the gripper's alone."""
+    import dataclasses
+
+    from cloak_jax import runs
+    from cloak_jax.data.normalization import Stats, stats_from_json
+
+    path, _, _ = run_dir
+    spec = runs.read_run(path)
+    assert spec.delta_actions is False  # a run.json of before the field reads as absolute
+    graphdef, params, extra, _ = runs.load_checkpoint(spec)
+    stats = stats_from_json(extra["norm_stats"])
+    small = np.array([0.05] * 7 + [0.5], np.float32)  # deltas of +-5 cm-ish rad: no joint limit is reached
+    stats["actions"] = Stats(mean=np.zeros(8, np.float32), std=small, q01=np.r_[-small[:7], 0.0].astype(np.float32),
+                             q99=np.r_[small[:7], 1.0].astype(np.float32))
+    delta = dataclasses.replace(spec, state_dropout=0.5, delta_actions=True)
+    pol = Policy(delta, graphdef, params, stats, "franka_robotiq", state_tokens=False)
+    src = robots.load("franka_robotiq")
+    base = _obs(np.random.default_rng(5), None)
+    d = np.array([0.2, -0.1, 0.15, 0.1, -0.2, 0.1, 0.3])
+    outs = []
+    for q in (src.arm_home(), src.arm_home() + d):
+        pol.reset(seed=0)
+        outs.append(pol.infer(dict(base, qpos=np.asarray(src.qpos(q, 0.4)))))
+    a0, a1 = outs[0].source_actions, outs[1].source_actions
+    np.testing.assert_allclose(a1[:, :7] - a0[:, :7], np.broadcast_to(d, (len(a0), 7)), atol=1e-4)
+    np.testing.assert_allclose(a1[:, 7], a0[:, 7], atol=1e-6)
+    assert np.abs(a0[:, :7] - outs[0].source_state[:7]).max() < 0.5  # near its state (read as absolute: ~2 rad off)
+
+
 def test_a_chunk_that_jumps_is_resolved_unchained_and_the_better_solve_returned(run_dir):
     """A chained src2trg whose worst step is over max_chunk_tip_err (5 cm) is not returned
     silently: the chunk is re-solved with every step from the current qpos, the solve with the

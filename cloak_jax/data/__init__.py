@@ -19,7 +19,7 @@ _HOME = {
                      "split_episodes"), "episodes"),
     **dict.fromkeys(("Layout", "LeRobotWriter", "VideoReader", "read_meta"), "lerobot"),
     **dict.fromkeys(("Stats", "compute_norm_stats", "load_norm_stats", "normalize", "save_norm_stats",
-                     "stats_from_json", "stats_to_json", "unnormalize"), "normalization"),
+                     "stats_from_json", "stats_to_json", "unnormalize", "to_delta", "from_delta"), "normalization"),
     **dict.fromkeys(("BATCH_KEYS", "DataConfig", "Loader", "ensure_norm_stats", "make_loader", "open_episodes",
                      "write_norm_stats"), "pipeline"),
 }

@@ -8,6 +8,12 @@ and the discrete state tokens then clip to the end bins). Statistics are per dim
 every frame of the training split, saved as openpi's `norm_stats.json`
 ({"norm_stats": {"state": {"mean", "std", "q01", "q99"}, "actions": {...}}}), by default next
 to the dataset: `<root>/meta/norm_stats.json`.
+
+Delta actions (openpi's `DeltaActions` on the joints): a chunk's arm targets relative to the state
+of its first frame, the gripper left absolute; `to_delta` / `from_delta` convert (the last
+dimension is the gripper). Their statistics are those of the deltas over every chunk position
+(openpi computes statistics after its transforms too), stored in their own file
+(`default_path(root, delta=True)` = `<root>/meta/norm_stats_delta.json`).
 """
 
 from __future__ import annotations
@@ -54,8 +60,23 @@ def compute_norm_stats(state: np.ndarray, actions: np.ndarray) -> NormStats:
     return {"state": Stats.of(state), "actions": Stats.of(actions)}
 
 
-def default_path(root: Path) -> Path:
-    return Path(root) / "meta" / "norm_stats.json"
+def default_path(root: Path, delta: bool = False) -> Path:
+    return Path(root) / "meta" / ("norm_stats_delta.json" if delta else "norm_stats.json")
+
+
+def to_delta(actions: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """Absolute action chunk(s) [..., H, d] -> arm targets minus the state [..., d] of the chunk's
+    first frame (dims 0 .. d - 2); the gripper (dim d - 1) stays absolute. float32."""
+    out = np.array(actions, np.float32)
+    out[..., :-1] -= np.asarray(state, np.float32)[..., None, :-1]
+    return out
+
+
+def from_delta(deltas: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """Inverse of `to_delta`: delta chunk(s) [..., H, d] + the state [..., d] -> absolute targets."""
+    out = np.array(deltas, np.float32)
+    out[..., :-1] += np.asarray(state, np.float32)[..., None, :-1]
+    return out
 
 
 def stats_to_json(stats: NormStats) -> dict:

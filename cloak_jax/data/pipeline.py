@@ -8,6 +8,8 @@ L = max_token_len; H = action_horizon = 16):
   exterior      uint8   [B, 224, 224, 3]  one exterior camera, letterboxed the same way
   state         float32 [B, 8]            7 joints + gripper, quantile-normalized (q01 -> -1, q99 -> 1)
   actions       float32 [B, H, 8]         joint-position targets + gripper, same normalization
+                                          (delta_actions: the arm's targets minus `state`'s raw
+                                          joints, normalized by the deltas' own statistics)
   qpos_src      float32 [B, 8]            RAW state: 7 joints (rad) + gripper g in [0, 1]
                                           (**0 = open, 1 = closed**, clipped to [0, 1]) for mask rendering
   T_ee_cam      float32 [B, 4, 4]         wrist camera (OpenCV optical frame) -> flange (DROID EE frame)
@@ -46,7 +48,7 @@ import jax
 import numpy as np
 
 from cloak_jax.data import normalization as nrm
-from cloak_jax.data.episodes import ACTION_HORIZON, Episodes
+from cloak_jax.data.episodes import ACTION_HORIZON, STATE_DIM, Episodes
 from cloak_jax.letterbox import letterbox
 from cloak_jax.model.tokenizer import PromptTokenizer, text_tokenizer
 
@@ -75,6 +77,8 @@ class DataConfig:
     #   first use; None: decode the videos per sample. Same samples either way.
     state_dropout: float = 0.0  # train split: share of samples whose prompt carries no state tokens (a
     #   fresh draw per visit, from the sampler's seed: resumable); val: never (deployment sends the state)
+    delta_actions: bool = False  # arm targets relative to the chunk's first state (openpi's DeltaActions;
+    #   the gripper stays absolute), normalized by their own statistics (norm_stats_delta.json)
 
     def __post_init__(self):
         for name in ("batch_size", "action_horizon", "image_size", "max_token_len", "read_threads"):
@@ -142,16 +146,17 @@ class ToModelInputs(grain.transforms.Map):
     """Per sample: normalize state/actions, tokenize prompt + discretized state (the prompt alone if
     `DropState` marked it), keep raw qpos."""
 
-    def __init__(self, stats: nrm.NormStats, tokenizer: PromptTokenizer):
-        self.stats, self.tokenizer = stats, tokenizer
+    def __init__(self, stats: nrm.NormStats, tokenizer: PromptTokenizer, delta_actions: bool = False):
+        self.stats, self.tokenizer, self.delta_actions = stats, tokenizer, delta_actions
 
     def map(self, s: dict) -> dict:
         state = nrm.normalize(s["state"], self.stats["state"])
+        actions = nrm.to_delta(s["actions"], s["state"]) if self.delta_actions else s["actions"]
         tokens, mask = self.tokenizer.tokenize(s["prompt"], None if s.get("drop_state") else state)
         qpos = np.asarray(s["state"], np.float32).copy()
         qpos[7] = np.clip(qpos[7], 0.0, 1.0)
         return {"wrist": s["wrist"], "exterior": s["exterior"], "state": state,
-                "actions": nrm.normalize(s["actions"], self.stats["actions"]), "qpos_src": qpos,
+                "actions": nrm.normalize(actions, self.stats["actions"]), "qpos_src": qpos,
                 "T_ee_cam": np.asarray(s["T_ee_cam"], np.float32), "tokens": tokens, "token_mask": mask,
                 "episode_index": np.int32(s["episode_index"]), "frame_index": np.int32(s["frame_index"])}
 
@@ -180,7 +185,29 @@ class LetterboxImages(grain.transforms.Map):
 
 
 def norm_stats_path(config: DataConfig) -> Path:
-    return Path(config.norm_stats) if config.norm_stats else nrm.default_path(Path(config.root))
+    return Path(config.norm_stats) if config.norm_stats else nrm.default_path(Path(config.root), config.delta_actions)
+
+
+DELTA_STATS_MAX_FRAMES = 1_000_000  # delta statistics read every k-th frame's chunk beyond this many frames
+
+
+def delta_action_rows(episodes: Episodes, split: str, max_frames: int = DELTA_STATS_MAX_FRAMES) -> np.ndarray:
+    """[n * H, 8]: every action of every frame's chunk as `normalization.to_delta` makes it (the
+    rows the delta statistics are over); frames in steps of ceil(N / max_frames) on a larger split."""
+    eps = episodes.episodes(split)
+    total = episodes.num_frames(split)
+    stride = max(1, -(-total // max_frames))
+    rows, offset = [], 0
+    for e in eps:
+        ep = episodes.episode(int(e))
+        n = ep["length"]
+        t = np.arange((-offset) % stride, n, stride)  # a global stride across episode boundaries
+        offset += n
+        if len(t) == 0:
+            continue
+        idx = np.minimum(t[:, None] + np.arange(episodes.action_horizon), n - 1)
+        rows.append(nrm.to_delta(ep["action"][idx], ep["state"][t]).reshape(-1, ep["action"].shape[-1]))
+    return np.concatenate(rows) if rows else np.zeros((0, STATE_DIM), np.float32)
 
 
 def open_episodes(config: DataConfig) -> Episodes:
@@ -208,6 +235,9 @@ def write_norm_stats(config: DataConfig, episodes: Episodes | None = None) -> Pa
               "episodes": int(len(episodes.episodes("train"))), "frames": int(len(state)),
               "val_fraction": config.val_fraction, "split_seed": config.split_seed,
               "calibration_table": None if config.calibration_table is None else str(config.calibration_table)}
+    if config.delta_actions:
+        actions = delta_action_rows(episodes, "train")
+        source.update(actions="delta", action_horizon=episodes.action_horizon)
     return nrm.save_norm_stats(nrm.compute_norm_stats(state, actions), norm_stats_path(config), source)
 
 
@@ -221,6 +251,9 @@ def stale_norm_stats(config: DataConfig, episodes: Episodes) -> str | None:
         return None
     src = nrm.norm_stats_source(path)
     digest = episodes.split_digest("train")
+    if src is not None and config.delta_actions and src.get("action_horizon") != episodes.action_horizon:
+        return (f"{path} holds delta statistics over chunks of {src.get('action_horizon')} actions, but this "
+                f"config's chunks have {episodes.action_horizon}")
     if src is None or src.get("digest") == digest:
         return None
     return (f"{path} holds statistics of train split {src.get('digest')} ({src.get('episodes')} episodes, "
@@ -321,7 +354,7 @@ def make_loader(config: DataConfig, split: str = "train", *, shuffle: bool | Non
     sampler = grain.samplers.IndexSampler(num_records=n, shard_options=shard, shuffle=shuffle,
                                           num_epochs=num_epochs, seed=config.seed)
     drop = [DropState(config.state_dropout)] if split == "train" and config.state_dropout > 0 else []
-    ops = [*drop, ToModelInputs(stats, make_tokenizer(config)),
+    ops = [*drop, ToModelInputs(stats, make_tokenizer(config), config.delta_actions),
            grain.transforms.Batch(batch_size=per_process, drop_remainder=drop_remainder),
            LetterboxImages(config.image_size)]
     read = grain.ReadOptions(num_threads=config.read_threads, prefetch_buffer_size=2 * per_process)

@@ -366,10 +366,13 @@ class Policy:
                                                     else None) for p, s in zip(prompts, states)))
         return jnp.asarray(np.stack(toks)), jnp.asarray(np.stack(masks))
 
-    def _source_chunk(self, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _source_chunk(self, chunk: np.ndarray, states: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """(source actions [b, H, na_s + 1] in raw units, clipped; their full source qpos [b, H, nq_s])
-        of the model's normalized chunk [b, H, >= na_s + 1]."""
+        of the model's normalized chunk [b, H, >= na_s + 1] (a delta_actions run's: relative to the
+        raw source states [b][na_s + 1])."""
         a_src = nrm.unnormalize(chunk[..., : self.n_state], self.stats["actions"])
+        if self.config.delta_actions:
+            a_src = nrm.from_delta(a_src, np.stack(states))
         na = len(self.source.arm_joints)
         a_src[..., na] = np.clip(a_src[..., na], 0.0, 1.0)
         lo, hi = self.source.arm_range[:, 0], self.source.arm_range[:, 1]
@@ -415,7 +418,7 @@ class Policy:
                                                             "token_mask": token_mask}, wm)
         rng = jax.random.fold_in(ep.rng, ep.calls)
         chunk = np.asarray(self._sample(self.params, rng, observation))
-        a_src, q_src_chunk = self._source_chunk(chunk)
+        a_src, q_src_chunk = self._source_chunk(chunk, [state])
         out = self._outputs(wm, [state], q_src[None], a_src, q_src_chunk, q_trg[None], 1)[0]
         ep.q_src_prev, ep.calls = q_src, ep.calls + 1
         return out
@@ -454,7 +457,7 @@ class Policy:
                                                             "token_mask": token_mask}, wm)
         keys = jnp.stack([jax.random.fold_in(eps[which[r]].rng, eps[which[r]].calls) for r in rows])
         chunk = np.asarray(self._sample_batch(self.params, keys, observation))
-        a_src, q_src_chunk = self._source_chunk(chunk)
+        a_src, q_src_chunk = self._source_chunk(chunk, states)
         outs = self._outputs(wm, states, q_src, a_src, q_src_chunk, q_trg, n)
         for k, i in enumerate(which):
             eps[i].q_src_prev, eps[i].calls = q_src[k], eps[i].calls + 1

@@ -71,6 +71,8 @@ class TrainConfig:
     #   None: decode videos per sample (same batches either way)
     state_dropout: float = 0.0  # share of training samples whose prompt carries no state tokens, so the
     #   model has to read the images (cloak_jax.data.pipeline.DropState); deployment always sends the state
+    delta_actions: bool = False  # predict the arm's targets relative to the current state (openpi's
+    #   DeltaActions; gripper absolute), normalized by the deltas' statistics; deployment adds the state back
     batch_size: int = 4  # global batch (split over every device of the mesh)
     num_val_batches: int = 2  # batches per validation (the same batches every time)
     toy_episodes: int = 8  # toy source only: episodes to generate

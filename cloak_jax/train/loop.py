@@ -69,6 +69,9 @@ def make_data(config: TrainConfig, model_config) -> Data:
         if config.state_dropout:
             raise ValueError(f"state_dropout = {config.state_dropout} needs a dataset (cloak_jax.data's loader "
                              "drops the state tokens); the toy source (dataset_dir = None) has none: set dataset_dir")
+        if config.delta_actions:
+            raise ValueError("delta_actions needs a dataset (cloak_jax.data's loader makes the deltas and their "
+                             "statistics); the toy source (dataset_dir = None) has none: set dataset_dir")
 
         n_val = max(1, config.toy_episodes // 4)  # the last episodes are held out
         frames = toy_frames(config.toy_episodes + n_val, config.toy_frames, max_token_len=model_config.max_token_len,
@@ -96,7 +99,8 @@ def data_config(config: TrainConfig, model_config=None):
                             batch_size=config.batch_size, seed=config.seed, max_token_len=model_config.max_token_len,
                             val_fraction=config.val_fraction, read_threads=config.data_read_threads,
                             worker_count=config.data_workers, tokenizer=config.tokenizer, norm_stats=config.norm_stats,
-                            frame_cache=config.frame_cache, state_dropout=config.state_dropout)
+                            frame_cache=config.frame_cache, state_dropout=config.state_dropout,
+                            delta_actions=config.delta_actions)
 
 
 def _loader_data(config: TrainConfig, model_config) -> Data:

@@ -10,6 +10,7 @@ import pytest
 
 from cloak_jax.data import (
     BATCH_KEYS,
+    from_delta,
     DataConfig,
     ensure_norm_stats,
     load_norm_stats,
@@ -20,6 +21,7 @@ from cloak_jax.data import (
     unnormalize,
     write_norm_stats,
 )
+from cloak_jax.data.pipeline import delta_action_rows
 from cloak_jax.letterbox import letterbox
 from cloak_jax.model.tokenizer import ByteTokenizer
 
@@ -122,6 +124,35 @@ def test_state_dropout_drops_the_state_tokens_of_a_share_of_train_samples(config
         assert all("State:" in tok.decode(x) for x in b["tokens"])
     with pytest.raises(ValueError, match="state_dropout must lie in"):
         dataclasses.replace(config, state_dropout=1.0)
+
+
+def test_delta_actions_are_the_chunk_minus_its_state_normalized_by_the_deltas_quantiles(config):
+    cfg = dataclasses.replace(config, delta_actions=True)
+    assert ensure_norm_stats(cfg) is not None  # its own file, made on first use; the absolute one is kept
+    assert load_norm_stats(config.root + "/meta/norm_stats.json")["actions"].q01.tolist() == \
+        make_loader(config).norm_stats["actions"].q01.tolist()
+    loader = make_loader(cfg)
+    eps = loader.episodes
+    rows = []  # the deltas by hand: every frame's 16 actions (the last repeated) minus its state's joints
+    for e in eps.episodes("train"):
+        ep = eps.episode(int(e))
+        for t in range(ep["length"]):
+            chunk = ep["action"][np.minimum(t + np.arange(16), ep["length"] - 1)].astype(np.float64)
+            chunk[:, :7] -= ep["state"][t, :7]
+            rows.append(chunk)
+    rows = np.concatenate(rows)
+    s = loader.norm_stats["actions"]
+    np.testing.assert_allclose(s.q01, np.percentile(rows, 1, axis=0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(s.q99, np.percentile(rows, 99, axis=0), rtol=1e-5, atol=1e-6)
+    b = next(iter(loader))
+    for i in range(len(b["actions"])):  # deployment's inverse recovers the absolute chunk
+        raw = eps.sample(int(b["episode_index"][i]), int(b["frame_index"][i]))
+        back = from_delta(unnormalize(b["actions"][i], s), b["qpos_src"][i])
+        np.testing.assert_allclose(back[:, :7], raw["actions"][:, :7], atol=1e-5)
+        np.testing.assert_allclose(back[:, 7], raw["actions"][:, 7], atol=1e-5)  # the gripper stays absolute
+    sub = delta_action_rows(eps, "train", max_frames=7)  # a large split: every k-th frame's chunk
+    n = eps.num_frames("train")
+    assert len(sub) == 16 * len(range(0, n, -(-n // 7)))
 
 
 def test_resume_gives_the_same_next_batches(config):
