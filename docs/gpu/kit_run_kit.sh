@@ -212,14 +212,24 @@ bench_train() {
   done
 }
 
+# KIT_EVAL_SETS: trial sets evaluated one after the other, each into out/eval/<run>_<set> with
+# `--trials <set>` added to KIT_EVAL_ARGS (e.g. "validation test"); unset: one evaluation into
+# out/eval/<run> with KIT_EVAL_ARGS alone. KIT_EVAL_RUNS: which runs (default: every run).
+KIT_EVAL_SETS=${KIT_EVAL_SETS:-}
+eval_dirs() { local name set; for name in ${KIT_EVAL_RUNS:-$(run_names)}; do
+  if [ -z "$KIT_EVAL_SETS" ]; then echo "$name $name -"; else for set in $KIT_EVAL_SETS; do echo "$name ${name}_$set $set"; done; fi
+done; }
+
 bench_eval() {
-  local name
-  for name in $(run_names); do
-    log "evaluate $name: $KIT_EVAL_ARGS"
+  local name dir set extra
+  while read -r name dir set; do
+    extra=(); [ "$set" != - ] && extra=(--trials "$set")
+    log "evaluate $name into out/eval/$dir: $KIT_EVAL_ARGS ${extra[*]}"
+    # shellcheck disable=SC2086
     XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=$KIT_PLATFORM timeout "$KIT_EVAL_S" "$PY" experiments/evaluate.py --run "out/train/$name" \
-      --out "out/eval/$name" --overwrite $KIT_EVAL_ARGS || log "evaluate $name rc $?"
-    cat "out/eval/$name/table.md" 2>/dev/null
-  done
+      --out "out/eval/$dir" --overwrite $KIT_EVAL_ARGS ${extra[@]+"${extra[@]}"} 2>&1 | grep -v "it/s\]" | tail -25
+    cat "out/eval/$dir/table.md" 2>/dev/null
+  done < <(eval_dirs)
 }
 
 bench_probe() {  # how much each run's chunks depend on its images and state (docs/sim/open_loop_check.py)
@@ -244,11 +254,14 @@ bench_pack() {  # what comes back: <= 8 files of <= 16 MiB (log.txt is the 1st)
   mkdir -p /tmp/pack && rm -rf /tmp/pack/*
   for name in $(run_names); do
     cp "out/train/$name/metrics.jsonl" "/tmp/pack/metrics_$name.jsonl" 2>/dev/null
-    cp "out/eval/$name/results.jsonl" "/tmp/pack/eval_$name.jsonl" 2>/dev/null
-    cp "out/eval/$name/table.md" "/tmp/pack/eval_table_$name.md" 2>/dev/null
-    [ -d "out/eval/$name/filmstrips" ] && cp -r "out/eval/$name/filmstrips" "/tmp/pack/filmstrips_$name"
     cp "out/train/$name/loss.png" "/tmp/pack/loss_$name.png" 2>/dev/null
     mv "$OUT/train_$name.log" /tmp/pack/ 2>/dev/null
+  done
+  local dir
+  for dir in $(eval_dirs | awk '{print $2}'); do
+    cp "out/eval/$dir/results.jsonl" "/tmp/pack/eval_$dir.jsonl" 2>/dev/null
+    cp "out/eval/$dir/table.md" "/tmp/pack/eval_table_$dir.md" 2>/dev/null
+    [ -d "out/eval/$dir/filmstrips" ] && cp -r "out/eval/$dir/filmstrips" "/tmp/pack/filmstrips_$dir"
   done
   tar -czf "$OUT/logs.tgz" -C /tmp/pack .
   if [ -n "${KIT_EXPORT:-}" ]; then  # evaluation weights: run.json + bf16 shards, one tar per run, split
