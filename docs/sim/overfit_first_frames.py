@@ -1,0 +1,93 @@
+"""Can the model learn a target that only its images give? Overfit the first frames of N episodes.
+
+At an episode's first frames the arm is at one start pose in every episode, so the state says
+nothing there. The expert's first chunk depends on where the objects are, that is on the images.
+This trains a model on those frames of N episodes with one fixed prompt and no state tokens, then
+measures the fit on the same samples (`val_action_mse`, normalized units) against the floor a
+blind model reaches: the spread of those chunks around their mean (`blind floor`). The control
+(`--blank`) sets every image to one constant frame: it must stay at the floor. A run with its
+images far below the floor learned to read them; one at the floor did not.
+
+    python docs/sim/overfit_first_frames.py --data out/data/sim_cpu19 --out out/overfit/images
+    python docs/sim/overfit_first_frames.py --data out/data/sim_cpu19 --out out/overfit/blank --blank
+
+The training itself is `cloak_jax.train.train` (the `debug_cloak` config's model, masks and step)
+on an in-memory batch source; nothing here is on the training path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+
+def samples(data: str, episodes: int, frames: int, blank: bool, max_token_len: int,
+            delta: bool = True) -> dict[str, np.ndarray]:
+    """The contract batch rows of frames 0 .. frames-1 of the first `episodes` train episodes."""
+    from cloak_jax.data import DataConfig, open_episodes
+    from cloak_jax.data import normalization as nrm
+    from cloak_jax.data.pipeline import LetterboxImages, ToModelInputs, make_tokenizer, norm_stats_path
+
+    dc = DataConfig(root=data, max_token_len=max_token_len, val_fraction=0.25, delta_actions=delta)
+    eps = open_episodes(dc)
+    stats = nrm.load_norm_stats(norm_stats_path(dc))
+    to_inputs = ToModelInputs(stats, make_tokenizer(dc), delta)
+    rows = []
+    for e in eps.episodes("train")[:episodes]:
+        for t in range(frames):
+            s = eps.sample(int(e), t)
+            s = {**s, "prompt": "do the task", "drop_state": True}  # one prompt, no state: only the images differ
+            if blank:
+                s["wrist"] = np.full_like(s["wrist"], 128)
+                s["exterior"] = np.full_like(s["exterior"], 128)
+            rows.append(to_inputs.map(s))
+    batch = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
+    return LetterboxImages(224).map(batch)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True, help="a make_dataset.py --sim dataset")
+    ap.add_argument("--out", required=True, help="the run's checkpoint dir")
+    ap.add_argument("--episodes", type=int, default=32)
+    ap.add_argument("--frames", type=int, default=4, help="frames 0 .. F-1 of each episode")
+    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--blank", action="store_true", help="control: every image one constant frame")
+    ap.add_argument("--absolute", action="store_true", help="absolute targets (default: delta actions, whose "
+                    "spread at the start pose is the motion itself; absolute ones differ there by little)")
+    a = ap.parse_args(argv)
+
+    from cloak_jax.train import get_config, train
+    from cloak_jax.train.loop import Data
+    from cloak_jax.train.source import ArrayIterator
+    from cloak_jax.data import normalization as nrm
+
+    config = get_config("debug_cloak").replace(
+        dataset_dir=None, make_fixture=False, checkpoint_dir=a.out, overwrite=True, batch_size=16,
+        num_train_steps=a.steps, learning_rate=1e-3, warmup_steps=min(50, a.steps - 1), decay_steps=a.steps, ema_decay=None,
+        val_interval=max(a.steps // 4, 1), save_interval=a.steps, num_val_batches=a.episodes * a.frames // 16,
+        image_augment=False, log_interval=50, progress=True)
+    rows = samples(a.data, a.episodes, a.frames, a.blank, config.model_config().max_token_len, not a.absolute)
+    n = len(rows["actions"])
+    val = ArrayIterator(rows, 16, shuffle=False)
+    data = Data(ArrayIterator(rows, 16, seed=0), [next(val) for _ in range(n // 16)],
+                extra={"norm_stats": json.loads(nrm.default_path(Path(a.data), not a.absolute).read_text())})
+    acts = rows["actions"][: (n // 16) * 16]
+    floor = float(np.mean(np.square(acts - acts.mean(0))))  # predicting the samples' mean chunk
+    hist = train(config, data)
+    vals = [(r["step"], r["val_action_mse"]) for r in hist if "val_action_mse" in r]
+    print(f"{'blank images' if a.blank else 'own images'}: {n} samples ({a.episodes} episodes x {a.frames} frames); "
+          f"blind floor {floor:.4f}; val_action_mse on the same samples by step "
+          + ", ".join(f"{s}: {v:.4f}" for s, v in vals))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
