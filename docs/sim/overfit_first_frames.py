@@ -4,8 +4,10 @@ At an episode's first frames the arm is at one start pose in every episode, so t
 nothing there. The expert's first chunk depends on where the objects are, that is on the images.
 This trains a model on those frames of N episodes with one fixed prompt and no state tokens, then
 measures the fit on the same samples (`val_action_mse`, normalized units) against the floor a
-blind model reaches: the spread of those chunks around their mean (`blind floor`). The control
-(`--blank`) sets every image to one constant frame: it must stay at the floor. A run with its
+blind model reaches: the spread of those chunks around their mean (`blind floor`; a blind flow-matching sampler, drawing from the chunks' marginal, scores twice
+that). The control (`--blank`) sets every image to one constant frame: it must stay at the floor.
+The default variant is `nomask`: with masks, the masked patches differ per episode (each has its
+own T_ee_cam) and tell the samples apart even with blank images. A run with its
 images far below the floor learned to read them; one at the floor did not.
 
     python docs/sim/overfit_first_frames.py --data out/data/sim_cpu19 --out out/overfit/images
@@ -59,7 +61,12 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=32)
     ap.add_argument("--frames", type=int, default=4, help="frames 0 .. F-1 of each episode")
     ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--action-horizon", type=int, default=16, help="the model's chunk length (the debug model's own "
+                    "is 4, over which the first frames' chunks barely differ: 4 % of the 16-step spread)")
     ap.add_argument("--blank", action="store_true", help="control: every image one constant frame")
+    ap.add_argument("--variant", default="nomask", help="the debug config's variant (default nomask: the cloak "
+                    "variant's wrist mask differs per episode with its T_ee_cam, so a model can tell the samples "
+                    "apart by the masked patches alone, even with blank images)")
     ap.add_argument("--absolute", action="store_true", help="absolute targets (default: delta actions, whose "
                     "spread at the start pose is the motion itself; absolute ones differ there by little)")
     a = ap.parse_args(argv)
@@ -69,22 +76,23 @@ def main(argv=None) -> int:
     from cloak_jax.train.source import ArrayIterator
     from cloak_jax.data import normalization as nrm
 
-    config = get_config("debug_cloak").replace(
+    config = get_config(f"debug_{a.variant}").replace(
         dataset_dir=None, make_fixture=False, checkpoint_dir=a.out, overwrite=True, batch_size=16,
         num_train_steps=a.steps, learning_rate=1e-3, warmup_steps=min(50, a.steps - 1), decay_steps=a.steps, ema_decay=None,
         val_interval=max(a.steps // 4, 1), save_interval=a.steps, num_val_batches=a.episodes * a.frames // 16,
-        image_augment=False, log_interval=50, progress=True)
+        image_augment=False, log_interval=50, progress=True, action_horizon=a.action_horizon)
     rows = samples(a.data, a.episodes, a.frames, a.blank, config.model_config().max_token_len, not a.absolute)
     n = len(rows["actions"])
     val = ArrayIterator(rows, 16, shuffle=False)
     data = Data(ArrayIterator(rows, 16, seed=0), [next(val) for _ in range(n // 16)],
                 extra={"norm_stats": json.loads(nrm.default_path(Path(a.data), not a.absolute).read_text())})
-    acts = rows["actions"][: (n // 16) * 16]
+    acts = rows["actions"][: (n // 16) * 16, : a.action_horizon]  # what the model fits (fit_actions)
     floor = float(np.mean(np.square(acts - acts.mean(0))))  # predicting the samples' mean chunk
+    # a blind flow-matching model samples from the chunks' marginal: E|x - y|^2 = 2 x the spread
     hist = train(config, data)
     vals = [(r["step"], r["val_action_mse"]) for r in hist if "val_action_mse" in r]
     print(f"{'blank images' if a.blank else 'own images'}: {n} samples ({a.episodes} episodes x {a.frames} frames); "
-          f"blind floor {floor:.4f}; val_action_mse on the same samples by step "
+          f"blind floor {floor:.4f} (the mean chunk; a blind sampler {2 * floor:.4f}); val_action_mse on the same samples by step "
           + ", ".join(f"{s}: {v:.4f}" for s, v in vals))
     return 0
 
