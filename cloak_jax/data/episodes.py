@@ -337,9 +337,10 @@ class Episodes:
         return int(eps[i]), int(frames[i])
 
     def action_chunk(self, e: int, t: int) -> np.ndarray:
-        """float32 [H, 8]: actions t .. t + H - 1, the last action repeated past the end."""
+        """float32 [H, 8]: actions t .. t + H - 1, the last action repeated past the end
+        ([k, H, 8] for an array of k frames t)."""
         ep = self.episode(e)
-        idx = np.minimum(t + np.arange(self.action_horizon), ep["length"] - 1)
+        idx = np.minimum(np.asarray(t)[..., None] + np.arange(self.action_horizon), ep["length"] - 1)
         return ep["action"][idx]
 
     @property

@@ -205,8 +205,8 @@ def delta_action_rows(episodes: Episodes, split: str, max_frames: int = DELTA_ST
         offset += n
         if len(t) == 0:
             continue
-        idx = np.minimum(t[:, None] + np.arange(episodes.action_horizon), n - 1)
-        rows.append(nrm.to_delta(ep["action"][idx], ep["state"][t]).reshape(-1, ep["action"].shape[-1]))
+        chunks = episodes.action_chunk(int(e), t)
+        rows.append(nrm.to_delta(chunks, ep["state"][t]).reshape(-1, chunks.shape[-1]))
     return np.concatenate(rows) if rows else np.zeros((0, STATE_DIM), np.float32)
 
 
