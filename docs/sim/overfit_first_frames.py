@@ -13,6 +13,10 @@ images far below the floor learned to read them; one at the floor did not.
     python docs/sim/overfit_first_frames.py --data out/data/sim_cpu19 --out out/overfit/images
     python docs/sim/overfit_first_frames.py --data out/data/sim_cpu19 --out out/overfit/blank --blank
 
+Generalization (`--held-out K --own-prompts --episodes 0`): train on the first frames of every
+training episode with their own instructions, measure on K unseen validation episodes. Below the
+floor with images and at it when blank: the model reads the scene in a way that transfers.
+
 The training itself is `cloak_jax.train.train` (the `debug_cloak` config's model, masks and step)
 on an in-memory batch source; nothing here is on the training path.
 """
@@ -31,8 +35,9 @@ sys.path.insert(0, str(ROOT))
 
 
 def samples(data: str, episodes: int, frames: int, blank: bool, max_token_len: int,
-            delta: bool = True) -> dict[str, np.ndarray]:
-    """The contract batch rows of frames 0 .. frames-1 of the first `episodes` train episodes."""
+            delta: bool = True, split: str = "train", own_prompts: bool = False) -> dict[str, np.ndarray]:
+    """The contract batch rows of frames 0 .. frames-1 of the first `episodes` episodes of `split`
+    (0: all of them), with one fixed prompt or (`own_prompts`) each episode's own instruction."""
     from cloak_jax.data import DataConfig, open_episodes
     from cloak_jax.data import normalization as nrm
     from cloak_jax.data.pipeline import LetterboxImages, ToModelInputs, make_tokenizer, norm_stats_path
@@ -42,10 +47,11 @@ def samples(data: str, episodes: int, frames: int, blank: bool, max_token_len: i
     stats = nrm.load_norm_stats(norm_stats_path(dc))
     to_inputs = ToModelInputs(stats, make_tokenizer(dc), delta)
     rows = []
-    for e in eps.episodes("train")[:episodes]:
+    chosen = eps.episodes(split)
+    for e in chosen[:episodes] if episodes else chosen:
         for t in range(frames):
             s = eps.sample(int(e), t)
-            s = {**s, "prompt": "do the task", "drop_state": True}  # one prompt, no state: only the images differ
+            s = {**s, "drop_state": True, **({} if own_prompts else {"prompt": "do the task"})}  # no state
             if blank:
                 s["wrist"] = np.full_like(s["wrist"], 128)
                 s["exterior"] = np.full_like(s["exterior"], 128)
@@ -58,7 +64,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True, help="a make_dataset.py --sim dataset")
     ap.add_argument("--out", required=True, help="the run's checkpoint dir")
-    ap.add_argument("--episodes", type=int, default=32)
+    ap.add_argument("--episodes", type=int, default=32, help="the first N training episodes (0: all)")
+    ap.add_argument("--own-prompts", action="store_true", help="each episode's own instruction instead of one "
+                    "fixed prompt (the model must then ground the named object in the images)")
+    ap.add_argument("--held-out", type=int, default=0, help="measure the fit on the first frames of this many "
+                    "validation episodes (the data's 25 %% split) instead of on the training samples: does the "
+                    "image reading generalize to unseen scenes?")
     ap.add_argument("--frames", type=int, default=4, help="frames 0 .. F-1 of each episode")
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--action-horizon", type=int, default=16, help="the model's chunk length (the debug model's own "
@@ -79,20 +90,30 @@ def main(argv=None) -> int:
     config = get_config(f"debug_{a.variant}").replace(
         dataset_dir=None, make_fixture=False, checkpoint_dir=a.out, overwrite=True, batch_size=16,
         num_train_steps=a.steps, learning_rate=1e-3, warmup_steps=min(50, a.steps - 1), decay_steps=a.steps, ema_decay=None,
-        val_interval=max(a.steps // 4, 1), save_interval=a.steps, num_val_batches=a.episodes * a.frames // 16,
+        val_interval=max(a.steps // 4, 1), save_interval=a.steps,
         image_augment=False, log_interval=50, progress=True, action_horizon=a.action_horizon)
-    rows = samples(a.data, a.episodes, a.frames, a.blank, config.model_config().max_token_len, not a.absolute)
-    n = len(rows["actions"])
-    val = ArrayIterator(rows, 16, shuffle=False)
-    data = Data(ArrayIterator(rows, 16, seed=0), [next(val) for _ in range(n // 16)],
+    make = lambda split, n_eps: samples(a.data, n_eps, a.frames, a.blank, config.model_config().max_token_len,  # noqa: E731
+                                        not a.absolute, split, a.own_prompts)
+    rows = make("train", a.episodes)
+    held = make("val", a.held_out) if a.held_out else rows
+    n, m = len(rows["actions"]), (len(held["actions"]) // 16) * 16
+    if m == 0:
+        raise SystemExit(f"--held-out {a.held_out}: {len(held['actions'])} samples, fewer than one batch of 16")
+    config = config.replace(num_val_batches=m // 16)
+    val = ArrayIterator(held, 16, shuffle=False)
+    data = Data(ArrayIterator(rows, 16, seed=0), [next(val) for _ in range(m // 16)],
                 extra={"norm_stats": json.loads(nrm.default_path(Path(a.data), not a.absolute).read_text())})
-    acts = rows["actions"][: (n // 16) * 16, : a.action_horizon]  # what the model fits (fit_actions)
-    floor = float(np.mean(np.square(acts - acts.mean(0))))  # predicting the samples' mean chunk
-    # a blind flow-matching model samples from the chunks' marginal: E|x - y|^2 = 2 x the spread
+    fit = lambda r: r["actions"][:, : a.action_horizon]  # noqa: E731  what the model fits (fit_actions)
+    # the blind floor: predicting the training samples' mean chunk for every measured sample
+    floor = float(np.mean(np.square(fit(held)[:m] - fit(rows).mean(0))))
+    # a blind flow-matching model samples from the chunks' marginal: E|x - y|^2 = spread + floor
+    spread = float(np.mean(np.square(fit(rows) - fit(rows).mean(0))))
     hist = train(config, data)
     vals = [(r["step"], r["val_action_mse"]) for r in hist if "val_action_mse" in r]
-    print(f"{'blank images' if a.blank else 'own images'}: {n} samples ({a.episodes} episodes x {a.frames} frames); "
-          f"blind floor {floor:.4f} (the mean chunk; a blind sampler {2 * floor:.4f}); val_action_mse on the same samples by step "
+    where = f"{m} held-out samples ({a.held_out} validation episodes)" if a.held_out else "the same samples"
+    print(f"{'blank images' if a.blank else 'own images'}, {'own prompts' if a.own_prompts else 'one prompt'}: "
+          f"{n} training samples ({len(rows['actions']) // a.frames} episodes x {a.frames} frames); blind floor "
+          f"{floor:.4f} (the mean chunk; a blind sampler {floor + spread:.4f}); val_action_mse on {where} by step "
           + ", ".join(f"{s}: {v:.4f}" for s, v in vals))
     return 0
 
