@@ -104,16 +104,19 @@ bench_sim() {
     --steps "$KIT_SIM_STEPS"
 }
 
-bench_serving() {
-  local t rc=0
-  local d dev
+bench_serving() {  # KIT_SERVING_ARGS: '|'-separated argument sets, one run each ("|--no-chain": chained, then unchained)
+  local t rc=0 d a dev variants
+  IFS='|' read -ra variants <<< "${KIT_SERVING_ARGS:-}"
+  [ "${#variants[@]}" -eq 0 ] && variants=("")
   for t in $KIT_TARGETS; do
     for d in $KIT_RETARGET_DEVICES; do
-      dev=(); [ "$d" != default ] && dev=(--retarget-device "$d")
-      log "bench_serving --model pi05 --target $t --iters $KIT_ITERS ${dev[*]} ${KIT_SERVING_ARGS:-}"
-      # shellcheck disable=SC2086  # KIT_SERVING_ARGS: extra bench_serving.py arguments, e.g. --no-chain
-      timeout "$KIT_SERVING_TIMEOUT" "$PY" experiments/bench_serving.py --model pi05 --target "$t" --iters "$KIT_ITERS" \
-        ${dev[@]+"${dev[@]}"} ${KIT_SERVING_ARGS:-} || rc=$?
+      for a in "${variants[@]}"; do
+        dev=(); [ "$d" != default ] && dev=(--retarget-device "$d")
+        log "bench_serving --model pi05 --target $t --iters $KIT_ITERS ${dev[*]} $a"
+        # shellcheck disable=SC2086  # $a: extra bench_serving.py arguments, e.g. --no-chain
+        timeout "$KIT_SERVING_TIMEOUT" "$PY" experiments/bench_serving.py --model pi05 --target "$t" --iters "$KIT_ITERS" \
+          ${dev[@]+"${dev[@]}"} $a || rc=$?
+      done
     done
   done
   return $rc
