@@ -133,10 +133,10 @@ bench_table() {  # issue 21: the whole 4 x 4 x 12 table for the `debug` policy o
     ls -d out/train/debug_table/[0-9]* >/dev/null 2>&1 || { log "no debug_table checkpoint"; return 1; }
   fi
   left=$((left - (SECONDS - t0)))
-  log "evaluate it: 4 x 4 x 12, --workers ${KIT_TABLE_WORKERS:-16} --batch 12, JAX on ${KIT_TABLE_PLATFORM:-cuda}, $left s"
+  log "evaluate it: 4 x 4 x 12, --workers ${KIT_TABLE_WORKERS:-16} --batch ${KIT_TABLE_BATCH:-12}, JAX on ${KIT_TABLE_PLATFORM:-cuda}, $left s"
   XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=${KIT_TABLE_PLATFORM:-cuda} timeout "$left" "$PY" \
     experiments/evaluate.py --run out/train/debug_table --out out/eval/debug_table --overwrite \
-    --workers "${KIT_TABLE_WORKERS:-16}" --batch 12 --no-filmstrips ${KIT_TABLE_ARGS:-} 2>&1 | grep -v "evaluate debug_table:" | tail -30
+    --workers "${KIT_TABLE_WORKERS:-16}" --batch "${KIT_TABLE_BATCH:-12}" --no-filmstrips ${KIT_TABLE_ARGS:-} 2>&1 | grep -v "evaluate debug_table:" | tail -30
   local rc=${PIPESTATUS[0]}
   log "table: $(wc -l < out/eval/debug_table/results.jsonl 2>/dev/null) trials written (rc $rc)"
   cp out/eval/debug_table/results.jsonl "$OUT/table_debug.jsonl" 2>/dev/null
