@@ -46,7 +46,11 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, default=3, help="every k-th frame of each episode")
     ap.add_argument("--steps", type=int, default=8, help="a chunk's figure: its worst step over the first k")
     ap.add_argument("--targets", nargs="+", default=["franka_umi", "franka_hand", "yam"])
+    ap.add_argument("--unchained-iters", type=int, nargs="*", default=[], help="also unchained solves with this "
+                    "many LM iterations per step (the default budget: retarget.SRC2TRG.n_iters)")
     a = ap.parse_args(argv)
+
+    import dataclasses
 
     from cloak_jax import retarget, robots
     from cloak_jax.sim.env import mount_pose
@@ -58,8 +62,11 @@ def main(argv=None) -> int:
     q_chunk = np.asarray(src.qpos(acts[..., :na], acts[..., na]), np.float64)  # [N, H, nq_s]
     print(f"{len(states)} chunks of {acts.shape[1]} steps from {a.data} (every {a.every}th frame); "
           f"figure: the worst tip of the worst step over steps 1-{a.steps}, mm")
-    print(f"{'target':12s} {'start':>14s} {'chained':>24s} {'unchained':>24s} {'unchained worse by > 1 mm':>26s}")
-    print(f"{'':12s} {'median / max':>14s} {'median / p95 / max':>24s} {'median / p95 / max':>24s}")
+    solves = [("chained", True, retarget.SRC2TRG.n_iters), ("unchained", False, retarget.SRC2TRG.n_iters)]
+    solves += [(f"unchained x{n}", False, n) for n in a.unchained_iters]
+    print(f"{'target':12s} {'start':>14s} " + " ".join(f"{n + ' (' + str(i) + ' it)':>24s}" for n, _, i in solves)
+          + "   chunks > 1 mm worse than chained")
+    print(f"{'':12s} {'median / max':>14s} " + " ".join(f"{'median / p95 / max':>24s}" for _ in solves))
     for name in a.targets:
         trg = robots.load(name)
         T = mount_pose(trg)
@@ -70,18 +77,18 @@ def main(argv=None) -> int:
         q_trg = np.asarray(retarget.src2trg(src, trg, np.repeat(q_now[:, None], 4, 1),
                                             np.repeat(home[None], len(q_now), 0), T_src_trg=T), np.float64)[:, -1]
         start = np.max(np.asarray(retarget.tip_residuals(src, q_now, trg, q_trg, T_a_b=T).pos), -1) * 1e3
-        worst, wall = {}, {}
-        for chain in (True, False):
+        worst, wall = [], []
+        for _, chain, iters in solves:
+            w = dataclasses.replace(retarget.SRC2TRG, n_iters=iters)
             t0 = time.perf_counter()
-            q = np.asarray(retarget.src2trg(src, trg, q_chunk, q_trg, chain=chain, T_src_trg=T), np.float64)
-            wall[chain] = time.perf_counter() - t0
+            q = np.asarray(retarget.src2trg(src, trg, q_chunk, q_trg, chain=chain, weights=w, T_src_trg=T), np.float64)
+            wall.append(time.perf_counter() - t0)
             r = np.max(np.asarray(retarget.tip_residuals(src, q_chunk, trg, q, T_a_b=T).pos), -1) * 1e3  # [N, H]
-            worst[chain] = r[:, : a.steps].max(-1)
+            worst.append(r[:, : a.steps].max(-1))
         q3 = lambda x: f"{np.median(x):6.2f} / {np.quantile(x, 0.95):6.2f} / {x.max():6.2f}"  # noqa: E731
-        frac = float(np.mean(worst[False] > worst[True] + 1.0))
-        print(f"{name:12s} {np.median(start):6.2f} / {start.max():5.2f} {q3(worst[True]):>24s} "
-              f"{q3(worst[False]):>24s} {100 * frac:25.1f} %   (CPU wall incl. compile: {wall[True]:.0f} / "
-              f"{wall[False]:.0f} s)")
+        worse = [f"{100 * float(np.mean(x > worst[0] + 1.0)):.1f} %" for x in worst[1:]]
+        print(f"{name:12s} {np.median(start):6.2f} / {start.max():5.2f} " + " ".join(f"{q3(x):>24s}" for x in worst)
+              + "   " + ", ".join(worse) + f"   (CPU wall incl. compile: {' / '.join(f'{t:.0f}' for t in wall)} s)")
     return 0
 
 
