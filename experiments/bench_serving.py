@@ -65,6 +65,8 @@ def _policy(args):
     opts = {"device": args.retarget_device}
     if args.no_chain:  # every chunk step solved from the current pose in parallel (src2trg chain=False)
         opts["chain"] = False
+    if args.src2trg_iters is not None:
+        opts["src2trg_iters"] = args.src2trg_iters
     if args.run:
         return Policy.load(args.run, args.target, T_src_trg=T, retarget_options=opts)
     from cloak_jax.train.source import toy_norm_stats
@@ -83,6 +85,8 @@ def main(argv=None) -> None:
     ap.add_argument("--retarget-device", default=None, help="where retargeting runs, e.g. 'cpu' (default: JAX's default)")
     ap.add_argument("--no-chain", action="store_true", help="src2trg solves the chunk's steps in parallel from the "
                     "current pose instead of each from the last (retarget_options chain=False)")
+    ap.add_argument("--src2trg-iters", type=int, default=None, help="LM iterations per chunk step (retarget_options "
+                    "src2trg_iters; default: retarget.SRC2TRG.n_iters)")
     args = ap.parse_args(argv)
 
     from cloak_jax import retarget
@@ -161,14 +165,15 @@ def main(argv=None) -> None:
         parts["trg2src (state)"] = lambda: policy.source_qpos(q)
         parts["src2trg (chunk)"] = lambda: retarget.src2trg(src, trg, chunk, q[None], T_src_trg=policy.T_src_trg,
                                                                 device=policy.options["device"],
-                                                                chain=policy.options.get("chain", True))
+                                                                chain=policy.options.get("chain", True),
+                                                                weights=policy.src2trg_weights)
     inner = {k: _median_ms(f, args.iters) for k, f in parts.items()}
 
     dev = jax.devices()[0]
     print(f"bench_serving: model {args.model if not args.run else args.run}, target {trg.name}, "
           f"{dev.platform} ({dev.device_kind}), client {client_name}, {args.iters} requests per form, "
           f"policy built in {t_build:.1f} s, retargeting on {policy.options['device'] or 'the default device'}"
-          f"{', src2trg unchained' if args.no_chain else ''}")
+          f"{', src2trg unchained' if args.no_chain else ''}, {policy.src2trg_weights.n_iters} src2trg iterations")
     for form, nbytes, t_first, ms in rows:
         print(f"\n### wrist/exterior frames: {form} ({nbytes / 1e3:.0f} kB request); first request "
               f"(compiles) {t_first:.1f} s")

@@ -110,6 +110,9 @@ def main(argv=None) -> None:
                     help="where retargeting runs, e.g. 'cpu' (the host) while the model runs on a GPU (default: JAX's default)")
     ap.add_argument("--no-chain", action="store_true", help="src2trg solves the chunk's steps in parallel from the "
                     "current pose instead of each from the last (retarget_options chain=False; faster on a GPU)")
+    ap.add_argument("--src2trg-iters", type=int, default=None, help="LM iterations per chunk step (default 60, "
+                    "retarget.SRC2TRG.n_iters); with --no-chain 240 was more accurate than the chained default "
+                    "(docs/benchmarks.md, 'Policy server')")
     ap.add_argument("--no-warmup", action="store_true", help="skip the warm-up steps (the first request compiles)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -124,7 +127,8 @@ def main(argv=None) -> None:
     target = robots.load(args.target)
     kw = {"T_ee_cam": None if args.T_ee_cam is None else read_T_ee_cam(args.T_ee_cam), "seed": args.seed,
           "num_steps": args.num_steps, "step": args.step, "ema": not args.no_ema,
-          "retarget_options": {"device": args.retarget_device, **({"chain": False} if args.no_chain else {})}}
+          "retarget_options": {"device": args.retarget_device, **({"chain": False} if args.no_chain else {}),
+                               **({} if args.src2trg_iters is None else {"src2trg_iters": args.src2trg_iters})}}
     if args.mount_at_home:
         from cloak_jax.train import run_config
 

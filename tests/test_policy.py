@@ -9,6 +9,7 @@ trained run evaluated closed loop through experiments/evaluate.py (issue 22's wh
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 from pathlib import Path
@@ -215,7 +216,6 @@ def test_bad_observations_and_options_are_named(run_dir):
 def test_state_tokens_false_prompts_without_the_state_and_only_for_a_state_dropout_run(run_dir):
     """On the source the wrist mask depends only on the gripper, so with the same images, prompt,
     g and seed, two arm poses give one chunk without state tokens and two chunks with them."""
-    import dataclasses
 
     from cloak_jax import runs
     from cloak_jax.data.normalization import stats_from_json
@@ -247,7 +247,6 @@ def test_a_delta_actions_run_adds_the_source_state_back(run_dir):
     """A delta_actions run's chunk is relative to the state: without state tokens (a state-dropout
     run) and on the source (whose mask depends only on g), moving the arm by d moves the whole
     chunk's arm targets by exactly d and leaves the gripper's alone."""
-    import dataclasses
 
     from cloak_jax import runs
     from cloak_jax.data.normalization import Stats, stats_from_json
@@ -305,6 +304,32 @@ def test_a_chunk_that_jumps_is_resolved_unchained_and_the_better_solve_returned(
     q_out, e_out, solve, resolved = pol.target_chunk(chunk, q)
     assert (solve, resolved) == ("chained", False)
     np.testing.assert_allclose(q_out, ref[True], atol=1e-6)
+
+
+def test_src2trg_iters_reaches_the_solver_and_bad_values_are_refused(run_dir, monkeypatch):
+    """retarget_options src2trg_iters sets the LM iterations of every chunk solve (chained and the
+    unchained re-solve alike) and nothing else; trg2src keeps its own. Non-integers, bools and
+    values < 1 are refused by name."""
+    path, _, _ = run_dir
+    for bad in (0, -3, 2.5, True, "60"):
+        with pytest.raises(ValueError, match="src2trg_iters must be an int >= 1"):
+            Policy.load(path, "franka_umi", retarget_options={"src2trg_iters": bad})
+    pol = Policy.load(path, "franka_umi", retarget_options={"src2trg_iters": 7, "chain": False})
+    assert pol.src2trg_weights == dataclasses.replace(retarget.SRC2TRG, n_iters=7)
+    assert "src2trg_iters" not in pol.options  # not passed on to trg2src
+    seen = []
+
+    def fake(source, target, q_src_chunk, q_trg_now, *, weights, chain, **kw):
+        seen.append((weights.n_iters, chain))
+        return np.repeat(np.asarray(q_trg_now)[:, None], q_src_chunk.shape[1], axis=1)
+
+    monkeypatch.setattr(retarget, "src2trg", fake)
+    src, umi = robots.load("franka_robotiq"), robots.load("franka_umi")
+    q = np.asarray(umi.qpos(src.arm_home(), 0.4), np.float64)
+    chunk = np.asarray(src.qpos(np.tile(src.arm_home(), (4, 1)), np.full(4, 0.4)), np.float64)
+    pol._src2trg(chunk[None], q[None], False)
+    assert seen == [(7, False)]
+    assert Policy.load(path, "franka_umi").src2trg_weights is retarget.SRC2TRG  # the default budget
 
 
 def _loads(name):

@@ -179,7 +179,10 @@ class Policy:
         `retarget.mount_at_home` for another arm). num_steps: Euler steps (None: the model's).
         tokenizer: override the run's tokenizer path (e.g. moved files). retarget_options: keyword
         options of `retarget.src2trg` / `trg2src` (grip, wrist, fingers; chain for src2trg; device,
-        e.g. "cpu": retargeting and the tip residuals on the host while the model runs on a GPU).
+        e.g. "cpu": retargeting and the tip residuals on the host while the model runs on a GPU;
+        src2trg_iters: LM iterations per chunk step, default `retarget.SRC2TRG.n_iters` (60). An
+        unchained solve starts the late steps farther away: 240 iterations unchained were more
+        accurate than 60 chained on held-out expert chunks, docs/benchmarks.md "Policy server").
         max_chunk_tip_err: m; a chained chunk whose worst step's tip residual exceeds it is re-solved
         unchained and the better of the two returned (module docstring; inf: never).
         pad_batch: `infer_batch` runs its pieces on at least this many rows (None: the n of
@@ -220,9 +223,16 @@ class Policy:
                              f"({self.source.name!r}): give its base pose in the source's base frame, e.g. "
                              f"T_src_trg=cloak_jax.retarget.mount_at_home(source, target)")
         self.options = dict(retarget_options or {})
-        unknown = set(self.options) - {"grip", "wrist", "fingers", "chain", "device"}
+        unknown = set(self.options) - {"grip", "wrist", "fingers", "chain", "device", "src2trg_iters"}
         if unknown:
-            raise ValueError(f"retarget_options {sorted(unknown)} unknown; use grip, wrist, fingers, chain, device")
+            raise ValueError(f"retarget_options {sorted(unknown)} unknown; use grip, wrist, fingers, chain, device, "
+                             "src2trg_iters")
+        iters = self.options.pop("src2trg_iters", None)
+        if iters is not None and (isinstance(iters, bool) or not isinstance(iters, (int, np.integer)) or iters < 1):
+            raise ValueError(f"retarget_options src2trg_iters must be an int >= 1 (LM iterations per chunk step), "
+                             f"got {iters!r}")
+        self.src2trg_weights = retarget.SRC2TRG if iters is None else dataclasses.replace(retarget.SRC2TRG,
+                                                                                            n_iters=int(iters))
         retarget.check_options(**{k: v for k, v in self.options.items() if k not in ("chain", "device")})
         self.options["device"] = retarget.resolve_device(self.options.get("device"))
         self.max_chunk_tip_err = float(max_chunk_tip_err)
@@ -500,7 +510,7 @@ class Policy:
         """src2trg of b chunks [b, H, nq_s] from q_trg [b, nq_t] and each step's worst tip residual [b, H] (m)."""
         opts = {**self.options, "chain": chain}
         q = np.array(retarget.src2trg(self.source, self.target, q_src_chunk, np.asarray(q_trg),
-                                      T_src_trg=self.T_src_trg, **opts), np.float64)
+                                      weights=self.src2trg_weights, T_src_trg=self.T_src_trg, **opts), np.float64)
         r = retarget.tip_residuals(self.source, q_src_chunk, self.target, q, T_a_b=self.T_src_trg,
                                    device=self.options["device"])
         return q, np.asarray(np.max(r.pos, axis=-1), np.float64)

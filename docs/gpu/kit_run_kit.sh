@@ -159,11 +159,12 @@ bench_trainstep() {  # the sim model's train step (toy frames: no dataset needed
     experiments/bench_train.py --model sim --batch 64 --steps 10 --variants ${KIT_TRAINSTEP_VARIANTS:-cloak nomask}
 }
 
-bench_data() {
+bench_data() {  # KIT_FRAME_CACHE=0: the dataset only (the generalization test reads first frames)
   if [ -f "$KIT_DATA/meta/info.json" ]; then log "dataset $KIT_DATA present (warm machine): kept"; else
     log "make_dataset --sim $KIT_DEMOS (JAX on the CPU in 16 worker processes)"
     JAX_PLATFORMS=cpu "$PY" experiments/make_dataset.py --sim "$KIT_DEMOS" --out "$KIT_DATA" --workers 16 || return 1
   fi
+  [ "${KIT_FRAME_CACHE:-1}" = 0 ] && { du -sh "$KIT_DATA"; return 0; }
   log "frame cache"
   JAX_PLATFORMS=cpu "$PY" - "$KIT_DATA" <<'PY' || return 1
 import sys, time
@@ -177,6 +178,22 @@ c = FrameCache.open(root / "frame_cache", eps) if (root / "frame_cache" / INDEX)
 print(f"frame cache: {c.index['frames']} frames x {len(c.index['cameras'])} cameras in {time.perf_counter() - t0:.1f} s")
 PY
   du -sh "$KIT_DATA" "$KIT_DATA/frame_cache"
+}
+
+bench_generalize() {  # issue 22: does the image reading transfer to unseen scenes? images vs blank, side by side
+  local m b
+  for m in images blank; do
+    b=""; [ "$m" = blank ] && b=--blank
+    log "generalization test ($m): ${KIT_GEN_MODEL:-sim} model, ${KIT_GEN_STEPS:-2000} steps on $KIT_DATA's first frames"
+    # shellcheck disable=SC2086
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_GEN_S:-420}" "$PY" \
+      docs/sim/overfit_first_frames.py --data "$KIT_DATA" --out "out/overfit/gen_$m" --model "${KIT_GEN_MODEL:-sim}" \
+      --batch-size "${KIT_GEN_BATCH:-64}" --learning-rate "${KIT_GEN_LR:-3e-4}" --steps "${KIT_GEN_STEPS:-2000}" \
+      --episodes "${KIT_GEN_EPISODES:-0}" --own-prompts --held-out "${KIT_GEN_HELD_OUT:-64}" $b \
+      > "$OUT/gen_$m.log" 2>&1 < /dev/null &
+  done
+  wait
+  for m in images blank; do tail -c 600 "$OUT/gen_$m.log" | tr '\r' '\n' | tail -2; done
 }
 
 # KIT_RUNS: ';'-separated runs "name config [train.py args]", trained side by side, each in out/train/<name>

@@ -17,7 +17,7 @@ Generalization (`--held-out K --own-prompts --episodes 0`): train on the first f
 training episode with their own instructions, measure on K unseen validation episodes. Below the
 floor with images and at it when blank: the model reads the scene in a way that transfers.
 
-The training itself is `cloak_jax.train.train` (the `debug_cloak` config's model, masks and step)
+The training itself is `cloak_jax.train.train` (the `<model>_<variant>` config's model, masks and step)
 on an in-memory batch source; nothing here is on the training path.
 """
 
@@ -40,10 +40,12 @@ def samples(data: str, episodes: int, frames: int, blank: bool, max_token_len: i
     (0: all of them), with one fixed prompt or (`own_prompts`) each episode's own instruction."""
     from cloak_jax.data import DataConfig, open_episodes
     from cloak_jax.data import normalization as nrm
-    from cloak_jax.data.pipeline import LetterboxImages, ToModelInputs, make_tokenizer, norm_stats_path
+    from cloak_jax.data.pipeline import LetterboxImages, ToModelInputs, make_tokenizer, norm_stats_path, write_norm_stats
 
     dc = DataConfig(root=data, max_token_len=max_token_len, val_fraction=0.25, delta_actions=delta)
     eps = open_episodes(dc)
+    if not norm_stats_path(dc).is_file():  # a fresh dataset (an existing file is used as it is)
+        write_norm_stats(dc, eps)
     stats = nrm.load_norm_stats(norm_stats_path(dc))
     to_inputs = ToModelInputs(stats, make_tokenizer(dc), delta)
     rows = []
@@ -72,6 +74,9 @@ def main(argv=None) -> int:
                     "image reading generalize to unseen scenes?")
     ap.add_argument("--frames", type=int, default=4, help="frames 0 .. F-1 of each episode")
     ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--model", default="debug", help="the model config: debug (CPU) or sim (the GPU machine)")
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--learning-rate", type=float, default=1e-3)
     ap.add_argument("--action-horizon", type=int, default=16, help="the model's chunk length (the debug model's own "
                     "is 4, over which the first frames' chunks barely differ: 4 % of the 16-step spread)")
     ap.add_argument("--blank", action="store_true", help="control: every image one constant frame")
@@ -87,21 +92,22 @@ def main(argv=None) -> int:
     from cloak_jax.train.source import ArrayIterator
     from cloak_jax.data import normalization as nrm
 
-    config = get_config(f"debug_{a.variant}").replace(
-        dataset_dir=None, make_fixture=False, checkpoint_dir=a.out, overwrite=True, batch_size=16,
-        num_train_steps=a.steps, learning_rate=1e-3, warmup_steps=min(50, a.steps - 1), decay_steps=a.steps, ema_decay=None,
+    B = a.batch_size
+    config = get_config(f"{a.model}_{a.variant}").replace(
+        dataset_dir=None, make_fixture=False, checkpoint_dir=a.out, overwrite=True, batch_size=B,
+        num_train_steps=a.steps, learning_rate=a.learning_rate, warmup_steps=min(50, a.steps - 1), decay_steps=a.steps, ema_decay=None,
         val_interval=max(a.steps // 4, 1), save_interval=a.steps,
         image_augment=False, log_interval=50, progress=True, action_horizon=a.action_horizon)
     make = lambda split, n_eps: samples(a.data, n_eps, a.frames, a.blank, config.model_config().max_token_len,  # noqa: E731
                                         not a.absolute, split, a.own_prompts)
     rows = make("train", a.episodes)
     held = make("val", a.held_out) if a.held_out else rows
-    n, m = len(rows["actions"]), (len(held["actions"]) // 16) * 16
+    n, m = len(rows["actions"]), (len(held["actions"]) // B) * B
     if m == 0:
-        raise SystemExit(f"--held-out {a.held_out}: {len(held['actions'])} samples, fewer than one batch of 16")
-    config = config.replace(num_val_batches=m // 16)
-    val = ArrayIterator(held, 16, shuffle=False)
-    data = Data(ArrayIterator(rows, 16, seed=0), [next(val) for _ in range(m // 16)],
+        raise SystemExit(f"--held-out {a.held_out}: {len(held['actions'])} samples, fewer than one batch of {B}")
+    config = config.replace(num_val_batches=m // B)
+    val = ArrayIterator(held, B, shuffle=False)
+    data = Data(ArrayIterator(rows, B, seed=0), [next(val) for _ in range(m // B)],
                 extra={"norm_stats": json.loads(nrm.default_path(Path(a.data), not a.absolute).read_text())})
     fit = lambda r: r["actions"][:, : a.action_horizon]  # noqa: E731  what the model fits (fit_actions)
     # the blind floor: predicting the training samples' mean chunk for every measured sample
