@@ -35,9 +35,11 @@ sys.path.insert(0, str(ROOT))
 
 
 def samples(data: str, episodes: int, frames: int, blank: bool, max_token_len: int,
-            delta: bool = True, split: str = "train", own_prompts: bool = False) -> dict[str, np.ndarray]:
+            delta: bool = True, split: str = "train", own_prompts: bool = False,
+            prompt_match: str | None = None) -> dict[str, np.ndarray]:
     """The contract batch rows of frames 0 .. frames-1 of the first `episodes` episodes of `split`
-    (0: all of them), with one fixed prompt or (`own_prompts`) each episode's own instruction."""
+    (0: all of them; only those whose instruction contains `prompt_match`, case-insensitive, if
+    given), with one fixed prompt or (`own_prompts`) each episode's own instruction."""
     from cloak_jax.data import DataConfig, open_episodes
     from cloak_jax.data import normalization as nrm
     from cloak_jax.data.pipeline import LetterboxImages, ToModelInputs, make_tokenizer, norm_stats_path, write_norm_stats
@@ -50,6 +52,10 @@ def samples(data: str, episodes: int, frames: int, blank: bool, max_token_len: i
     to_inputs = ToModelInputs(stats, make_tokenizer(dc), delta)
     rows = []
     chosen = eps.episodes(split)
+    if prompt_match:
+        chosen = [e for e in chosen if prompt_match.lower() in eps.episode(int(e))["prompts"][0].lower()]
+        if not chosen:
+            raise SystemExit(f"--prompt-match {prompt_match!r}: no {split} episode's instruction contains it")
     for e in chosen[:episodes] if episodes else chosen:
         for t in range(frames):
             s = eps.sample(int(e), t)
@@ -69,6 +75,8 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=32, help="the first N training episodes (0: all)")
     ap.add_argument("--own-prompts", action="store_true", help="each episode's own instruction instead of one "
                     "fixed prompt (the model must then ground the named object in the images)")
+    ap.add_argument("--prompt-match", default=None, help="only episodes whose instruction contains this text, "
+                    "e.g. 'fold' (the towel task: one salient object, nothing to ground by name)")
     ap.add_argument("--held-out", type=int, default=0, help="measure the fit on the first frames of this many "
                     "validation episodes (the data's 25 %% split) instead of on the training samples: does the "
                     "image reading generalize to unseen scenes?")
@@ -99,7 +107,7 @@ def main(argv=None) -> int:
         val_interval=max(a.steps // 4, 1), save_interval=a.steps,
         image_augment=False, log_interval=50, progress=True, action_horizon=a.action_horizon)
     make = lambda split, n_eps: samples(a.data, n_eps, a.frames, a.blank, config.model_config().max_token_len,  # noqa: E731
-                                        not a.absolute, split, a.own_prompts)
+                                        not a.absolute, split, a.own_prompts, a.prompt_match)
     rows = make("train", a.episodes)
     held = make("val", a.held_out) if a.held_out else rows
     n, m = len(rows["actions"]), (len(held["actions"]) // B) * B
