@@ -75,6 +75,8 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=32, help="the first N training episodes (0: all)")
     ap.add_argument("--own-prompts", action="store_true", help="each episode's own instruction instead of one "
                     "fixed prompt (the model must then ground the named object in the images)")
+    ap.add_argument("--augment", action="store_true", help="openpi's image augmentation, as training uses it "
+                    "(default off: the test asks what the images alone carry)")
     ap.add_argument("--prompt-match", default=None, help="only episodes whose instruction contains this text, "
                     "e.g. 'fold' (the towel task: one salient object, nothing to ground by name)")
     ap.add_argument("--held-out", type=int, default=0, help="measure the fit on the first frames of this many "
@@ -105,7 +107,7 @@ def main(argv=None) -> int:
         dataset_dir=None, make_fixture=False, checkpoint_dir=a.out, overwrite=True, batch_size=B,
         num_train_steps=a.steps, learning_rate=a.learning_rate, warmup_steps=min(50, a.steps - 1), decay_steps=a.steps, ema_decay=None,
         val_interval=max(a.steps // 4, 1), save_interval=a.steps,
-        image_augment=False, log_interval=50, progress=True, action_horizon=a.action_horizon)
+        image_augment=a.augment, log_interval=50, progress=True, action_horizon=a.action_horizon)
     make = lambda split, n_eps: samples(a.data, n_eps, a.frames, a.blank, config.model_config().max_token_len,  # noqa: E731
                                         not a.absolute, split, a.own_prompts, a.prompt_match)
     rows = make("train", a.episodes)
