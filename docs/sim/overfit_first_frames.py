@@ -4,8 +4,10 @@ At an episode's first frames the arm is at one start pose in every episode, so t
 nothing there. The expert's first chunk depends on where the objects are, that is on the images.
 This trains a model on those frames of N episodes with one fixed prompt and no state tokens, then
 measures the fit on the same samples (`val_action_mse`, normalized units) against the floor a
-blind model reaches: the spread of those chunks around their mean (`blind floor`; a blind flow-matching sampler, drawing from the chunks' marginal, scores twice
-that). The control (`--blank`) sets every image to one constant frame: it must stay at the floor.
+blind model reaches: the measured chunks' error against the training chunks' mean (`blind floor`;
+a blind flow-matching sampler, drawing from the training chunks' marginal, scores that plus their
+spread: twice the floor when measured on the training samples themselves). The control
+(`--blank`) sets every image to one constant frame: it must stay at or above the floor.
 The default variant is `nomask`: with masks, the masked patches differ per episode (each has its
 own T_ee_cam) and tell the samples apart even with blank images. A run with its
 images far below the floor learned to read them; one at the floor did not.
