@@ -245,7 +245,8 @@ def test_load_4_clients_x_250_requests_none_lost_or_reordered_health_answered_me
 
     def poll(stop):
         while not stop.is_set():
-            health.append(_healthz(server.port))
+            status, _ = _healthz(server.port)
+            health.append((status, server.stats["requests"]))  # how far the load was when it answered
             time.sleep(0.02)
 
     threads = [threading.Thread(target=run, args=(c,)) for c in range(n_clients)]
@@ -264,7 +265,11 @@ def test_load_4_clients_x_250_requests_none_lost_or_reordered_health_answered_me
     assert not errors, errors[:5]
     assert policy.n_calls == n_clients * n_req and server.stats["requests"] == n_clients * n_req
     assert server.stats["errors"] == 0 and server.stats["dropped"] == 0
-    assert len(health) > 5 and all(s == 200 for s, _ in health) and max(dt for _, dt in health) < 2.0
+    assert health and all(s == 200 for s, _ in health)
+    # answered *during* the load, not queued behind it: health replies land at many different points
+    # of the run (no wall-clock bound: a loaded 2-core CI box can stall any one reply for seconds)
+    during = {n for _, n in health if 0 < n < n_clients * n_req}
+    assert len(during) >= 5, f"health was answered at only {sorted(during)} of {n_clients * n_req} requests"
     growth_mb = (peaks["end"] - peaks["warm"]) / 1024  # ru_maxrss is in kB on Linux
     assert growth_mb < 40, f"peak memory grew {growth_mb:.1f} MB over {n_clients * (n_req - warm)} requests"
 
