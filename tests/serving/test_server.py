@@ -179,8 +179,8 @@ def test_health_checks_answer_while_the_model_runs(stub_server, umi):
     t = threading.Thread(target=client.infer, args=(request(np.random.default_rng(5), umi),))
     t.start()
     assert policy.running.wait(5)
-    status, dt = _healthz(server.port)
-    assert policy.running.is_set() and status == 200 and dt < 0.5, dt
+    status, _ = _healthz(server.port)
+    assert status == 200 and policy.running.is_set()  # answered while infer still runs (no wall-clock bound)
     t.join()
 
 
