@@ -15,10 +15,11 @@ byte tokens. After warm-up calls (the compiles, reported apart), each figure is 
   client encode   packing the request (openpi's msgpack_numpy; part of end to end)
   server decode   unpacking it (server_timing.decode_ms)
   adapter         the DROID keys -> Policy observation (server_timing.adapt_ms)
-  Policy.infer    policy_timing.infer_ms, and inside it, timed in-process on the same request:
-                    trg2src (the state), target mask (render + vote), src2trg (the chunk), and
-                    "model + rest" = Policy.infer minus those: the sampler, letterboxing,
-                    tokenizing, the tip-residual checks
+  Policy.infer    policy_timing.infer_ms, and inside it the policy's own per-step laps of the
+                    same requests (policy_timing.<part>_ms, `Policy.last_timing`): check,
+                    trg2src (the state), tokens, target mask (render + vote), model (exterior
+                    letterbox + the sampler), src2trg (the chunk, its tip-residual checks and
+                    any re-solve), outputs
   reply encode    packing the reply (timed apart on a reply; part of end to end)
   transport+rest  end to end minus the parts above (loopback, queueing, client decode)
 """
@@ -89,8 +90,7 @@ def main(argv=None) -> None:
                     "src2trg_iters; default: retarget.SRC2TRG.n_iters)")
     args = ap.parse_args(argv)
 
-    from cloak_jax import retarget
-    from cloak_jax.serving import PolicyServer, packb, policy_observation, spec_from_policy, unpackb
+    from cloak_jax.serving import PolicyServer, packb, spec_from_policy, unpackb
     from cloak_jax.serving.client import PolicyClient, droid_observation
 
     try:
@@ -110,7 +110,7 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     policy = _policy(args)
     t_build = time.perf_counter() - t0
-    trg, src = policy.target, policy.source
+    trg = policy.target
     hw = (180, 320)
     spec = spec_from_policy(policy, wrist_hw=hw)
     rs = np.random.default_rng(0)
@@ -135,7 +135,7 @@ def main(argv=None) -> None:
             client.infer(req)  # the compiles for this image size
             t_first = time.perf_counter() - t0
             client.infer(req)
-            e2e, dec, adapt, inf, queue = [], [], [], [], []
+            e2e, dec, adapt, inf, queue, laps = [], [], [], [], [], []
             for _ in range(args.iters):
                 t0 = time.perf_counter()
                 rep = client.infer(req)
@@ -145,6 +145,7 @@ def main(argv=None) -> None:
                 adapt.append(st["adapt_ms"])
                 queue.append(st["queue_ms"])
                 inf.append(rep["policy_timing"]["infer_ms"])
+                laps.append({k[:-3]: v for k, v in rep["policy_timing"].items() if k != "infer_ms"})
             data = packb(req)
             reply = {k: v for k, v in rep.items()}
             enc_req = _median_ms(lambda: packb(req), args.iters)
@@ -152,39 +153,27 @@ def main(argv=None) -> None:
             rows.append((form, len(data), t_first, {"end to end": np.median(e2e), "client encode": enc_req,
                                                     "server decode": np.median(dec), "adapter": np.median(adapt),
                                                     "queue": np.median(queue), "Policy.infer": np.median(inf),
-                                                    "reply encode": enc_rep}))
+                                                    "reply encode": enc_rep},
+                         {k: float(np.median([lp[k] for lp in laps])) for k in laps[0]}))
             assert np.array_equal(unpackb(data)["prompt"], req["prompt"])
-
-    # inside Policy.infer, in-process on the same observation (the server's adapter made it)
-    obs, _ = policy_observation(requests[forms[0]], spec)
-    q = obs["qpos"]
-    out = policy.infer(obs)
-    chunk = np.asarray(src.qpos(out.source_actions[:, :-1], out.source_actions[:, -1]))[None]
-    parts = {"target mask (render + vote)": lambda: policy.wrist_masks(obs["wrist"], q).patch_mask}
-    if not policy.same:
-        parts["trg2src (state)"] = lambda: policy.source_qpos(q)
-        parts["src2trg (chunk)"] = lambda: retarget.src2trg(src, trg, chunk, q[None], T_src_trg=policy.T_src_trg,
-                                                                device=policy.options["device"],
-                                                                chain=policy.options.get("chain", True),
-                                                                weights=policy.src2trg_weights)
-    inner = {k: _median_ms(f, args.iters) for k, f in parts.items()}
 
     dev = jax.devices()[0]
     print(f"bench_serving: model {args.model if not args.run else args.run}, target {trg.name}, "
           f"{dev.platform} ({dev.device_kind}), client {client_name}, {args.iters} requests per form, "
           f"policy built in {t_build:.1f} s, retargeting on {policy.options['device'] or 'the default device'}"
           f"{', src2trg unchained' if args.no_chain else ''}, {policy.src2trg_weights.n_iters} src2trg iterations")
-    for form, nbytes, t_first, ms in rows:
+    names = {"check": "check", "trg2src": "trg2src (state)", "tokens": "tokens",
+             "mask": "target mask (render + vote)", "model": "model (letterbox + sampler)",
+             "src2trg": "src2trg (chunk + residual checks)", "outputs": "outputs"}
+    for form, nbytes, t_first, ms, inner in rows:
         print(f"\n### wrist/exterior frames: {form} ({nbytes / 1e3:.0f} kB request); first request "
               f"(compiles) {t_first:.1f} s")
         print("| part | ms (median) |\n|---|---|")
         known = ms["client encode"] + ms["server decode"] + ms["adapter"] + ms["Policy.infer"] + ms["reply encode"]
         for k in ("end to end", "client encode", "server decode", "adapter", "queue", "Policy.infer"):
             print(f"| {k} | {ms[k]:.2f} |")
-        if form == forms[0]:
-            for k, v in inner.items():
-                print(f"|   {k} | {v:.2f} |")
-            print(f"|   model + rest | {ms['Policy.infer'] - sum(inner.values()):.2f} |")
+        for k, v in inner.items():
+            print(f"|   {names.get(k, k)} | {v:.2f} |")
         print(f"| reply encode | {ms['reply encode']:.2f} |")
         print(f"| transport + rest | {ms['end to end'] - known:.2f} |")
 

@@ -45,6 +45,12 @@ added the known targets' T(g), a training-time construction).
           `chunk_solve` "identity" (on the source) | "chained" | "unchained", `chunk_resolved`
           whether the chained solve was over `max_chunk_tip_err` and the unchained one was tried
 
+Timing: after each `infer` / `infer_batch`, `policy.last_timing` holds its wall-clock ms per step
+(`TIMING_PARTS`: check = validating the observations, trg2src, tokens, mask = render + patch vote
+(waited for), model = exterior letterbox + the sampler up to the chunk on the host, src2trg = the
+chunk's retargeting with its tip-residual checks and any re-solve, outputs) and their "total"; the
+policy server sends them to clients as `policy_timing`.
+
 Jitted pieces: the rasterizer (per image size), letterboxing, the sampler (`jax.jit` over
 params, key and observation) and the retargeting solvers; the host code between them only
 validates, tokenizes and normalizes. `infer` is one robot per call (no batch axis).
@@ -71,6 +77,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from pathlib import Path
 from typing import Any
 
@@ -93,6 +100,26 @@ from cloak_jax.wrist import WristFrame, WristMasks
 OBS_KEYS = ("wrist", "exterior", "qpos", "prompt")
 MAX_CHUNK_TIP_ERR = 0.05  # m: a chained chunk's worst tip residual above this is re-solved unchained
 FIRST_SOLVES = 6  # trg2src calls of an episode's first state (from a cold guess); later states: 1
+TIMING_PARTS = ("check", "trg2src", "tokens", "mask", "model", "src2trg", "outputs")  # `Policy.last_timing`
+
+
+class _Laps:
+    """Wall-clock laps (ms) of one control step, one per step name (`Policy.last_timing`)."""
+
+    def __init__(self):
+        self.t = time.perf_counter()
+        self.ms = {k: 0.0 for k in TIMING_PARTS}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.ms[name] += 1e3 * (now - self.t)
+        self.t = now
+
+    def done(self) -> dict[str, float]:
+        return {**self.ms, "total": sum(self.ms.values())}
+
+
+_fold_in_rows = jax.jit(jax.vmap(jax.random.fold_in))  # row i: fold_in(keys[i], calls[i]), one dispatch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -259,9 +286,13 @@ class Policy:
             return nnx.merge(graphdef, p).sample_actions(None, obs, steps, noise=noise)
 
         self._sample_batch = jax.jit(sample_keys)
+        # g of qpos rows [b, nq] of the source (0) or the target (1): one jitted call per batch shape
+        g_rows = [jax.jit(jax.vmap(functools.partial(retarget.g_of_q, s))) for s in self._sides]
+        self._g_rows = lambda i, q: g_rows[i](q)
         self.seed = int(seed)
         self._frames: dict[tuple[int, int], WristFrame] = {}
         self._episodes: list[_Episode] | None = None  # reset_batch's
+        self.last_timing: dict[str, float] = {}  # ms per step of the last infer / infer_batch (module docstring)
         self.reset()
 
     @classmethod
@@ -352,8 +383,13 @@ class Policy:
         return self._frames[(h, w)]
 
     def _state(self, q_src: np.ndarray) -> np.ndarray:
-        g = float(retarget.g_of_q(self._sides[0], jnp.asarray(q_src, jnp.float32)))
-        return np.concatenate([q_src[np.asarray(self.source.arm_qadr)], [g]]).astype(np.float32)
+        return self._states(np.asarray(q_src)[None])[0]
+
+    def _states(self, q_src: np.ndarray) -> list[np.ndarray]:
+        """The model's state (source arm joints + g, float32 [na_s + 1]) of each source qpos row [b, nq_s]."""
+        g = np.asarray(self._g_rows(0, jnp.asarray(q_src, jnp.float32)), np.float64)
+        arm = np.asarray(q_src)[:, np.asarray(self.source.arm_qadr)]
+        return list(np.concatenate([arm, g[:, None]], axis=1).astype(np.float32))
 
     def _check_obs(self, obs: dict) -> tuple[np.ndarray, np.ndarray, str, np.ndarray]:
         """(wrist, exterior, prompt, q_trg [nq_t]) of one observation, or a ValueError naming the problem."""
@@ -399,14 +435,14 @@ class Policy:
     def _target_g(self, q_chunk: np.ndarray) -> np.ndarray:
         """[b, H] the target's g of its qpos chunk [b, H, nq_t]."""
         flat = jnp.asarray(q_chunk.reshape(-1, self.target.nq), jnp.float32)
-        g = jax.vmap(functools.partial(retarget.g_of_q, self._sides[1]))(flat)
-        return np.asarray(g).reshape(q_chunk.shape[:-1])
+        return np.asarray(self._g_rows(1, flat)).reshape(q_chunk.shape[:-1])
 
     def _outputs(self, wm: WristMasks, states: list[np.ndarray], q_src: np.ndarray, a_src: np.ndarray,
-                 q_src_chunk: np.ndarray, q_trg: np.ndarray, rows: int) -> list[PolicyOutput]:
+                 q_src_chunk: np.ndarray, q_trg: np.ndarray, rows: int, laps: _Laps) -> list[PolicyOutput]:
         """Steps 4 and the outputs of the first `rows` rows of a batch (wm, q_src, a_src, ... [b, ...])."""
         state_err = self._state_err(q_src, q_trg)  # retargeting's best effort, reported
         q_chunk, chunk_err, solve, resolved = self._target_chunks(q_src_chunk, q_trg)
+        laps.lap("src2trg")
         g_t = self._target_g(q_chunk)
         wrist, mask, patch = (np.asarray(x) for x in (wm.wrist, wm.mask, wm.patch_mask))
         arm = np.asarray(self.target.arm_qadr)
@@ -417,20 +453,28 @@ class Policy:
 
     def infer(self, obs: dict) -> PolicyOutput:
         """One control step on the target (module docstring): observation -> target action chunk."""
+        laps = _Laps()
         wrist, exterior, prompt, q_trg = self._check_obs(obs)
         ep = self._episode
+        laps.lap("check")
         q_src = self.source_qpos(q_trg)
         state = self._state(q_src)
+        laps.lap("trg2src")
         tokens, token_mask = self._tokens([prompt], [state])
-        wm = self.wrist_masks(wrist, q_trg)
+        laps.lap("tokens")
+        wm = jax.block_until_ready(self.wrist_masks(wrist, q_trg))
+        laps.lap("mask")
         ext = _letterbox(jnp.asarray(exterior), self.size)[None]
         observation = model_observation(self.model_config, {"exterior": ext, "tokens": tokens,
                                                             "token_mask": token_mask}, wm)
         rng = jax.random.fold_in(ep.rng, ep.calls)
         chunk = np.asarray(self._sample(self.params, rng, observation))
+        laps.lap("model")
         a_src, q_src_chunk = self._source_chunk(chunk, [state])
-        out = self._outputs(wm, [state], q_src[None], a_src, q_src_chunk, q_trg[None], 1)[0]
+        out = self._outputs(wm, [state], q_src[None], a_src, q_src_chunk, q_trg[None], 1, laps)[0]
         ep.q_src_prev, ep.calls = q_src, ep.calls + 1
+        laps.lap("outputs")
+        self.last_timing = laps.done()
         return out
 
     def infer_batch(self, obs: list[dict], which: list[int] | None = None) -> list[PolicyOutput]:
@@ -447,6 +491,7 @@ class Policy:
                              f"(reset_batch({len(eps)}))")
         if not obs:
             return []
+        laps = _Laps()
         checked = [self._check_obs(o) for o in obs]
         for k, name in ((0, "wrist"), (1, "exterior")):
             sizes = sorted({c[k].shape for c in checked})
@@ -457,20 +502,28 @@ class Policy:
         rows = list(range(n)) + [0] * (max(self.pad_batch or len(eps), n) - n)  # padding: copies of row 0
         wrists, exteriors, prompts, q_trg = zip(*(checked[r] for r in rows))
         q_trg = np.stack(q_trg)
+        laps.lap("check")
         q_src = self._source_qpos(q_trg, [eps[which[r]].q_src_prev for r in rows])
-        states = [self._state(q) for q in q_src]
+        states = self._states(q_src)
+        laps.lap("trg2src")
         tokens, token_mask = self._tokens(list(prompts), states)
+        laps.lap("tokens")
         image = _letterbox_batch(jnp.asarray(np.stack(wrists)), self.size)
-        wm = self._wrist_masks(image, wrists[0].shape[:2], q_trg)
+        wm = jax.block_until_ready(self._wrist_masks(image, wrists[0].shape[:2], q_trg))
+        laps.lap("mask")
         ext = _letterbox_batch(jnp.asarray(np.stack(exteriors)), self.size)
         observation = model_observation(self.model_config, {"exterior": ext, "tokens": tokens,
                                                             "token_mask": token_mask}, wm)
-        keys = jnp.stack([jax.random.fold_in(eps[which[r]].rng, eps[which[r]].calls) for r in rows])
+        keys = _fold_in_rows(jnp.stack([eps[which[r]].rng for r in rows]),
+                             jnp.asarray([eps[which[r]].calls for r in rows], jnp.uint32))
         chunk = np.asarray(self._sample_batch(self.params, keys, observation))
+        laps.lap("model")
         a_src, q_src_chunk = self._source_chunk(chunk, states)
-        outs = self._outputs(wm, states, q_src, a_src, q_src_chunk, q_trg, n)
+        outs = self._outputs(wm, states, q_src, a_src, q_src_chunk, q_trg, n, laps)
         for k, i in enumerate(which):
             eps[i].q_src_prev, eps[i].calls = q_src[k], eps[i].calls + 1
+        laps.lap("outputs")
+        self.last_timing = laps.done()
         return outs
 
     def target_chunk(self, q_src_chunk: Float[Array, "H nq_s"], q_trg: Float[Array, " nq_t"]
@@ -516,4 +569,4 @@ class Policy:
         return q, np.asarray(np.max(r.pos, axis=-1), np.float64)
 
 
-__all__ = ["OBS_KEYS", "Policy", "PolicyOutput"]
+__all__ = ["OBS_KEYS", "Policy", "PolicyOutput", "TIMING_PARTS"]

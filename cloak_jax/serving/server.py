@@ -12,7 +12,9 @@ openpi's `WebsocketClientPolicy` (PyPI `openpi-client`) drives it unchanged:
        server_timing  {infer_ms: decode + adapter + policy + reply build (ms; openpi's name),
                        decode_ms, queue_ms (waiting for the model), adapt_ms, prev_total_ms: the
                        previous request of this connection, receipt to sent (from the 2nd on)}
-       policy_timing  {infer_ms: the `Policy.infer` call}
+       policy_timing  {infer_ms: the `Policy.infer` call, and <part>_ms for each step of its
+                       `last_timing` (`cloak_jax.policy.runtime.TIMING_PARTS`: trg2src, mask,
+                       model, src2trg, ...) when the policy keeps one}
   4. an error (bad input, a failure) is sent as a **text** frame with the message, then the
      connection is closed with 1011 (1009 for an oversized request), as openpi does; openpi's
      client raises RuntimeError with the message. The server keeps serving other connections.
@@ -294,7 +296,9 @@ class PolicyServer:
                 if conn.prev_total_ms is not None:
                     timing["prev_total_ms"] = conn.prev_total_ms
                 reply["server_timing"] = timing
-                reply["policy_timing"] = {"infer_ms": 1e3 * (t_inf - t_adapt)}
+                parts = getattr(self.policy, "last_timing", None) or {}
+                reply["policy_timing"] = {"infer_ms": 1e3 * (t_inf - t_adapt),
+                                          **{f"{k}_ms": float(v) for k, v in parts.items() if k != "total"}}
             data = wire.packb(reply)
         except (ObservationError, ValueError) as e:  # WireError is a ValueError; so are Policy's own checks
             self._count("errors")

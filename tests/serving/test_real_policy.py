@@ -14,6 +14,7 @@ import pytest
 from conftest import HW, openpi_client
 from flax import nnx
 
+from cloak_jax.policy import TIMING_PARTS
 from cloak_jax.serving import PolicyServer, spec_from_policy
 from cloak_jax.serving import observation as ob
 from cloak_jax.serving.client import droid_observation
@@ -68,7 +69,14 @@ def test_openpi_client_gets_policy_infer_actions_for_both_image_forms(policy):
         np.testing.assert_array_equal(rep["actions"], np.c_[out.arm, out.gripper])
         np.testing.assert_array_equal(rep["qpos_actions"], out.actions)
         np.testing.assert_array_equal(rep["chunk_tip_err"], out.chunk_tip_err)
-        assert rep["state_tip_err"] == out.state_tip_err and rep["policy_timing"]["infer_ms"] > 0
+        assert rep["state_tip_err"] == out.state_tip_err
+        # the policy's own laps of that request: every step, each inside the server's timing of the call
+        pt = rep["policy_timing"]
+        assert set(pt) == {"infer_ms"} | {f"{k}_ms" for k in TIMING_PARTS}
+        assert all(pt[f"{k}_ms"] > 0 for k in ("trg2src", "mask", "model", "src2trg"))
+        assert min(pt.values()) >= 0 and sum(pt[f"{k}_ms"] for k in TIMING_PARTS) <= pt["infer_ms"]
+    assert set(policy.last_timing) == set(TIMING_PARTS) | {"total"}
+    assert policy.last_timing["total"] == pytest.approx(sum(policy.last_timing[k] for k in TIMING_PARTS))
     np.testing.assert_array_equal(again["actions"], replies[0]["actions"])
     assert not np.array_equal(replies[0]["actions"], replies[1]["actions"])  # the images (and noise) differ
 
