@@ -10,7 +10,8 @@
 
 Writes to --out: results.jsonl (one line per trial: trial, task, embodiment, method, prompt,
 stages with the step each was first reached, highest, progression, success, steps, queries, wall
-time), table.md / table.csv (progression and success, mean +- SEM %, per task and task-averaged,
+time, policy_s: the wall time of the batched policy calls it took part in, first_query_s: the
+batch's first call, compiles included; the run ends by printing their medians per embodiment), table.md / table.csv (progression and success, mean +- SEM %, per task and task-averaged,
 the paper's layout), bars.png (task-averaged progression per embodiment x method, SEM bars),
 filmstrips/<embodiment>_<task>.png (the first trial of each: wrist above exterior, keyframes over
 time), manifest.json (what was run). A killed run continues with --resume (finished trials are
@@ -149,6 +150,19 @@ def _batched(run: str, emb, horizon: int, n: int, batch: int, cache: dict, state
     if key not in cache:
         cache[key] = _policy(run, emb, horizon, batch, state_tokens)
     return cache[key]
+
+
+def time_split(recs: list[dict]) -> str:
+    """Where the trials' wall time went, per embodiment (medians over trials): the batched policy
+    calls (the first one, which compiles, apart) and the rest (simulation, rendering, stages)."""
+    import numpy as np
+
+    lines = ["time split (median per trial): embodiment, wall s, policy calls s (first call s), rest s"]
+    for emb in sorted({r["embodiment"] for r in recs if "policy_s" in r}):
+        rs = [r for r in recs if r["embodiment"] == emb and "policy_s" in r]
+        wall, pol, first = (float(np.median([r[k] for r in rs])) for k in ("wall_s", "policy_s", "first_query_s"))
+        lines.append(f"  {emb}: {wall:.1f}, {pol:.1f} ({first:.1f}), {wall - pol:.1f}")
+    return "\n".join(lines)
 
 
 def groups(jobs: list, batch: int) -> list[list]:
@@ -331,6 +345,7 @@ def main(argv=None) -> None:
     bar.close()
     write_summary(records, out)
     print(f"{len(jobs)} trials in {time.perf_counter() - t0:.0f} s")
+    print(time_split(records[len(done):]))
     print(report.markdown(report.summarize(records)))
 
 

@@ -423,12 +423,13 @@ def test_a_two_step_trained_debug_run_evaluates_closed_loop(tmp_path):
     H = config.model_config().action_horizon  # 4: the 8 steps take two queries
     for r in a:
         assert set(r) == {"trial", "task", "embodiment", "method", "prompt", "stages", "highest", "n_stages",
-                          "progression", "success", "steps", "queries", "wall_s"}
+                          "progression", "success", "steps", "queries", "wall_s", "policy_s", "first_query_s"}
         assert r["steps"] == 8 and r["queries"] == 8 // H and r["n_stages"] == 4
         assert [s["name"] for s in r["stages"]] == list(STAGE_NAMES["pick_place"])
         assert all(s["step"] is None or 1 <= s["step"] <= 8 for s in r["stages"])
         assert r["progression"] == r["highest"] / 4 and isinstance(r["success"], bool) and r["prompt"]
-    strip = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
+    timing = ("wall_s", "policy_s", "first_query_s")
+    strip = lambda rs: [{k: v for k, v in r.items() if k not in timing} for r in rs]  # noqa: E731
     assert strip(a) == strip(b)
     for f in ("table.md", "table.csv", "bars.png", "filmstrips/franka_umi_pick_place.png"):
         assert (tmp_path / "a" / f).is_file(), f

@@ -50,7 +50,9 @@ class Batch:
 def run_batch(envs: list[SimEnv], policy, horizon: int = OPEN_LOOP_HORIZON, max_steps: int = MAX_STEPS,
               keyframes: bool | list[bool] = False, on_step=None) -> list[dict]:
     """Trials in lockstep (module docstring); one result record per env, in order (stages with
-    their first step, success, steps, queries, wall time; "frames": [(step, wrist, exterior)] for
+    their first step, success, steps, queries, wall time; policy_s: the wall time of the batched policy
+    calls it took part in, first_query_s: the batch's first call, compiles included; "frames":
+    [(step, wrist, exterior)] for
     the envs with keyframes: one flag for all or one per env). on_step(env, action): called before
     every step with the target qpos about to be executed (e.g. to record a demonstration)."""
     if horizon < 1:
@@ -68,6 +70,8 @@ def run_batch(envs: list[SimEnv], policy, horizon: int = OPEN_LOOP_HORIZON, max_
     frames = [[] for _ in envs]
     queries = [0] * len(envs)
     walls = [0.0] * len(envs)
+    policy_s = [0.0] * len(envs)  # wall time of the policy calls each env took part in
+    first_s = None  # the first call's wall time (it compiles the policy's pieces)
     images = getattr(policy, "needs_images", True)
     running = [i for i in range(len(envs))]
     while running:
@@ -75,7 +79,12 @@ def run_batch(envs: list[SimEnv], policy, horizon: int = OPEN_LOOP_HORIZON, max_
         for i, o in zip(running, obs):
             if film[i]:
                 frames[i].append((envs[i].t, o["wrist"], o["exterior"]))
+        tq = time.perf_counter()
         outs = policy.infer_batch(obs, list(running))
+        dq = time.perf_counter() - tq
+        first_s = dq if first_s is None else first_s
+        for i in running:
+            policy_s[i] += dq
         if len(outs) != len(running):
             raise ValueError(f"infer_batch returned {len(outs)} outputs for {len(running)} observations")
         for i, out in zip(running, outs):
@@ -101,7 +110,8 @@ def run_batch(envs: list[SimEnv], policy, horizon: int = OPEN_LOOP_HORIZON, max_
         rec = {"trial": trial["id"], "task": trial["task"], "embodiment": env.emb.name, "prompt": trial["prompt"],
                "stages": [{"name": n, "step": s} for n, s in zip(STAGE_NAMES[trial["task"]], tk.reached)],
                "highest": tk.highest, "n_stages": tk.n, "progression": tk.progression, "success": tk.success,
-               "steps": env.t, "queries": queries[i], "wall_s": round(walls[i], 3)}
+               "steps": env.t, "queries": queries[i], "wall_s": round(walls[i], 3),
+               "policy_s": round(policy_s[i], 3), "first_query_s": round(first_s, 3)}
         if film[i]:
             o = env.observe(images=True)
             rec["frames"] = frames[i] + [(env.t, o["wrist"], o["exterior"])]

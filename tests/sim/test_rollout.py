@@ -57,3 +57,8 @@ def test_batch_in_lockstep_equals_one_by_one():
             e.close()
     for b, s in zip(batch, single):
         assert b["stages"] == s["stages"] and b["steps"] == s["steps"] and b["queries"] == s["queries"]
+    for r in batch + single:  # the policy's share of the wall time, the first (compiling) call within it
+        assert 0 < r["first_query_s"] <= r["policy_s"] <= r["wall_s"]
+    # every env of the batch sat in the same first call; the longest-running one in every call
+    assert len({r["first_query_s"] for r in batch}) == 1
+    assert max(r["policy_s"] for r in batch) == batch[np.argmax([r["queries"] for r in batch])]["policy_s"]
