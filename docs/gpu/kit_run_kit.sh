@@ -145,6 +145,7 @@ bench_table() {  # issue 21: the whole 4 x 4 x 12 table for the `debug` policy o
 
 # ---- Table 1 in simulation (issue 22): data -> frame cache -> train (variants side by side) -> eval
 KIT_DEMOS=${KIT_DEMOS:-150}            # demonstrations per task
+KIT_DATA_SEED=${KIT_DATA_SEED:-0}      # make_dataset --seed (1: the CPU generalization test's out/data/gen1200)
 KIT_DATA=${KIT_DATA:-out/data/sim_tasks}
 KIT_VARIANTS=${KIT_VARIANTS:-"cloak nomask"}
 KIT_TRAIN_S=${KIT_TRAIN_S:-200}        # wall seconds of training in this call (killed after; resumed next call)
@@ -162,7 +163,7 @@ bench_trainstep() {  # the sim model's train step (toy frames: no dataset needed
 bench_data() {  # KIT_FRAME_CACHE=0: the dataset only (the generalization test reads first frames)
   if [ -f "$KIT_DATA/meta/info.json" ]; then log "dataset $KIT_DATA present (warm machine): kept"; else
     log "make_dataset --sim $KIT_DEMOS (JAX on the CPU in 16 worker processes)"
-    JAX_PLATFORMS=cpu "$PY" experiments/make_dataset.py --sim "$KIT_DEMOS" --out "$KIT_DATA" --workers 16 || return 1
+    JAX_PLATFORMS=cpu "$PY" experiments/make_dataset.py --sim "$KIT_DEMOS" --seed "$KIT_DATA_SEED" --out "$KIT_DATA" --workers 16 || return 1
   fi
   [ "${KIT_FRAME_CACHE:-1}" = 0 ] && { du -sh "$KIT_DATA"; return 0; }
   log "frame cache"
