@@ -286,9 +286,9 @@ class Policy:
             return nnx.merge(graphdef, p).sample_actions(None, obs, steps, noise=noise)
 
         self._sample_batch = jax.jit(sample_keys)
-        # g of qpos rows [b, nq] of the source (0) or the target (1): one jitted call per batch shape
-        g_rows = [jax.jit(jax.vmap(functools.partial(retarget.g_of_q, s))) for s in self._sides]
-        self._g_rows = lambda i, q: g_rows[i](q)
+        # g of qpos rows [b, nq] of the source (0) or the target (1): one vmapped call, eager (its
+        # few primitives compile once per shape for every Policy; a jit here would per instance)
+        self._g_rows = lambda i, q: jax.vmap(functools.partial(retarget.g_of_q, self._sides[i]))(q)
         self.seed = int(seed)
         self._frames: dict[tuple[int, int], WristFrame] = {}
         self._episodes: list[_Episode] | None = None  # reset_batch's
