@@ -50,11 +50,11 @@ class Batch:
 def run_batch(envs: list[SimEnv], policy, horizon: int = OPEN_LOOP_HORIZON, max_steps: int = MAX_STEPS,
               keyframes: bool | list[bool] = False, on_step=None) -> list[dict]:
     """Trials in lockstep (module docstring); one result record per env, in order (stages with
-    their first step, success, steps, queries, wall time; policy_s: the wall time of the batched policy
-    calls it took part in, first_query_s: the batch's first call, compiles included; "frames":
-    [(step, wrist, exterior)] for
-    the envs with keyframes: one flag for all or one per env). on_step(env, action): called before
-    every step with the target qpos about to be executed (e.g. to record a demonstration)."""
+    their first step, success, steps, queries, wall time; policy_s: the wall time of the batched
+    policy calls it took part in, first_query_s: the batch's first call, compiles included;
+    "frames": [(step, wrist, exterior)] for the envs with keyframes: one flag for all or one per
+    env). on_step(env, action): called before every step with the target qpos about to be executed
+    (e.g. to record a demonstration)."""
     if horizon < 1:
         raise ValueError(f"open_loop_horizon must be >= 1, got {horizon}")
     film = [bool(keyframes)] * len(envs) if isinstance(keyframes, bool) else [bool(k) for k in keyframes]
