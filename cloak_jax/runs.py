@@ -39,7 +39,7 @@ CHECKPOINT_ITEMS = ("state", "data", "extra")  # the items of a <dir>/<step> che
 # Fields added to TrainConfig after runs were written, with the value those runs implicitly had
 # (a run.json without the field ran so; resuming it needs the same value, not the new default).
 ADDED_FIELDS: dict[str, Any] = {"tokenizer": "byte", "image_augment": False, "norm_stats": None, "state_dropout": 0.0,
-                                 "action_horizon": None, "delta_actions": False}
+                                 "action_horizon": None, "delta_actions": False, "vit_posemb": None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +60,7 @@ class RunSpec:
     action_horizon: int | None = None  # the model's chunk length override
     state_dropout: float = 0.0  # share of training prompts without the state (Policy(state_tokens=False) needs > 0)
     delta_actions: bool = False  # the model's arm actions are relative to the source state (Policy adds it back)
+    vit_posemb: str | None = None  # the ViT's position embeddings override (None: the model's)
 
     @classmethod
     def of(cls, config) -> RunSpec:
@@ -85,11 +86,13 @@ MODEL_OVERRIDES = ("compute_dtype", "remat", "max_token_len", "action_horizon") 
 
 def model_config(config):
     """The `cloak_jax.model.ModelConfig` named by `config.model`, with its compute_dtype / remat /
-    max_token_len / action_horizon overrides (those that are not None)."""
+    max_token_len / action_horizon / vit_posemb overrides (those that are not None)."""
     from cloak_jax.model import get_config as get_model_config
 
     cfg = get_model_config(config.model)
     over = {k: getattr(config, k) for k in MODEL_OVERRIDES if getattr(config, k) is not None}
+    if getattr(config, "vit_posemb", None) is not None:
+        over["vit"] = dataclasses.replace(cfg.vit, posemb=config.vit_posemb)
     return cfg.replace(**over) if over else cfg
 
 

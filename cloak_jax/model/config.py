@@ -40,6 +40,9 @@ if TYPE_CHECKING:
     from cloak_jax.model.vla import Pi05
 
 
+POSEMBS = ("learn", "sincos2d")  # ViTConfig.posemb
+
+
 @dataclasses.dataclass(frozen=True)
 class ViTConfig:
     """SigLIP-style vision encoder."""
@@ -50,10 +53,18 @@ class ViTConfig:
     num_heads: int  # attention heads (head_dim = width / num_heads)
     patch_size: int = 14  # square patches, px
     image_size: int = 224  # square input images, px
+    # position embeddings: "learn" (SigLIP's, a parameter; openpi's weights need it) or "sincos2d"
+    # (fixed 2D sine-cosine of the patch's row and column, big_vision's posemb_sincos_2d; no parameter)
+    posemb: str = "learn"
 
     def __post_init__(self):
         if self.width % self.num_heads:
             raise ValueError(f"ViT width {self.width} not divisible by heads {self.num_heads}")
+        if self.posemb not in POSEMBS:
+            raise ValueError(f"ViT posemb must be one of {POSEMBS}, got {self.posemb!r}")
+        if self.posemb == "sincos2d" and self.width % 4:
+            raise ValueError(f"posemb 'sincos2d' needs a ViT width divisible by 4 (sin/cos of row and column), "
+                             f"got {self.width}")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} not a multiple of {self.patch_size}")
 

@@ -1,8 +1,8 @@
 """SigLIP-style ViT with Cloak's patch mask as an attention bias in every layer.
 
 Architecture (big_vision / openpi `siglip.py`, So400m/14 at pi05 size): 14x14 patch embedding
-(conv, stride 14), learned position embeddings, pre-LayerNorm blocks (MHA with biases, GELU MLP),
-final LayerNorm, no pooling, a Dense head to the backbone width.
+(conv, stride 14), learned position embeddings (or fixed 2D sine-cosine ones: `ViTConfig.posemb`),
+pre-LayerNorm blocks (MHA with biases, GELU MLP), final LayerNorm, no pooling, a Dense head to the backbone width.
 
 Masking: `patch_mask[b, p]` True = masked. Every block's attention reads only unmasked keys
 (`attention.attention`). A masked patch's pixels enter only its own token (patch embedding,
@@ -71,6 +71,23 @@ def _block(p: dict, x: jax.Array, mask: jax.Array | None) -> jax.Array:
     return x + jnp.einsum("btf,fd->btd", y, c("mlp1_kernel")) + c("mlp1_bias")
 
 
+def posemb_sincos2d(grid: int, width: int, temperature: float = 10_000.0) -> Float[Array, "1 p width"]:
+    """Fixed 2D sine-cosine position embeddings of a `grid` x `grid` patch grid (patches row-major).
+
+    A quarter of the channels each: sin and cos of the column, then of the row, at `width / 4`
+    frequencies geometric from 1 to 1 / `temperature` (big_vision's `posemb_sincos_2d`). Nearby
+    patches get nearby codes, so a readout of position learned at some patches holds at the others.
+    """
+    if width % 4:
+        raise ValueError(f"posemb_sincos2d needs width divisible by 4, got {width}")
+    n = width // 4
+    omega = 1.0 / temperature ** (jnp.arange(n, dtype=jnp.float32) / max(n - 1, 1))
+    row, col = jnp.meshgrid(jnp.arange(grid, dtype=jnp.float32), jnp.arange(grid, dtype=jnp.float32), indexing="ij")
+    c = col.reshape(-1)[:, None] * omega[None]
+    r = row.reshape(-1)[:, None] * omega[None]
+    return jnp.concatenate([jnp.sin(c), jnp.cos(c), jnp.sin(r), jnp.cos(r)], axis=1)[None]
+
+
 class ViT(nnx.Module):
     """images [b, 224, 224, 3] in [-1, 1] (+ patch mask) -> tokens [b, 256, out_width]."""
 
@@ -79,8 +96,8 @@ class ViT(nnx.Module):
         P, D = cfg.patch_size, cfg.width
         self.patch_kernel = nnx.Param(lecun(rngs.params(), (P, P, 3, D), (0, 1, 2), 3, stacked=False))
         self.patch_bias = nnx.Param(jnp.zeros((D,)))
-        # big_vision's "learn" posemb init: normal(stddev = 1/sqrt(width)).
-        self.pos_embedding = nnx.Param(jax.random.normal(rngs.params(), (1, cfg.num_patches, D)) * D**-0.5)
+        if cfg.posemb == "learn":  # big_vision's "learn" posemb init: normal(stddev = 1/sqrt(width)).
+            self.pos_embedding = nnx.Param(jax.random.normal(rngs.params(), (1, cfg.num_patches, D)) * D**-0.5)
         self.blocks = ViTBlocks(cfg, rngs=rngs)
         self.norm_scale = nnx.Param(jnp.ones((D,)))
         self.norm_bias = nnx.Param(jnp.zeros((D,)))
@@ -99,7 +116,11 @@ class ViT(nnx.Module):
         )
         kernel = self.patch_kernel[...].reshape(-1, cfg.width).astype(f32)  # HWIO -> [(p q c), D]
         x = patches @ kernel + self.patch_bias[...].astype(f32)
-        return (x + self.pos_embedding[...].astype(f32)).astype(self.dtype)
+        if cfg.posemb == "learn":
+            pos = self.pos_embedding[...].astype(f32)
+        else:
+            pos = posemb_sincos2d(cfg.grid, cfg.width)
+        return (x + pos).astype(self.dtype)
 
     def __call__(
         self, images: Float[Array, "b hh ww 3"], patch_mask: Bool[Array, "b p"] | None

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from cloak_jax.augment import AugmentConfig
+from cloak_jax.model.config import POSEMBS
 
 Variant = Literal["cloak", "noaug", "overlap", "nomask"]  # a Literal, so `--help` lists the choices
 VARIANTS: tuple[str, ...] = typing.get_args(Variant)
@@ -53,6 +54,8 @@ class TrainConfig:
     max_token_len: int | None = None  # override the model's prompt token budget (must fit the data's prompts)
     action_horizon: int | None = None  # override the model's chunk length H (<= the data's 16 actions per
     #   sample, cloak_jax.data.episodes.ACTION_HORIZON)
+    vit_posemb: str | None = None  # override the ViT's position embeddings: learn | sincos2d (fixed, for
+    #   from-scratch training: nearby patches get nearby codes); openpi's weights need learn
     init_weights: str | None = None  # openpi pi0.5 params dir (orbax) to start from; None: random init
     tokenizer: str = "byte"  # prompt tokenizer: "byte" (offline, random-init models) or a SentencePiece
     #   .model path; openpi's weights need PaliGemma's (gs://big_vision/paligemma_tokenizer.model)
@@ -127,11 +130,17 @@ class TrainConfig:
             raise ValueError(f"need 0 <= warmup_steps < decay_steps, got {self.warmup_steps}, {self.decay_steps}")
         if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in (0, 1) or None, got {self.ema_decay}")
+        if self.vit_posemb is not None and self.vit_posemb not in POSEMBS:
+            raise ValueError(f"vit_posemb must be one of {POSEMBS} or None (the model's), got {self.vit_posemb!r}")
         if self.action_horizon is not None and not 1 <= int(self.action_horizon) <= 16:
             raise ValueError(f"action_horizon must be in 1 .. 16 (the data's actions per sample) or None, "
                              f"got {self.action_horizon}")
         if self.mask_dilate_px < 0:
             raise ValueError(f"mask_dilate_px must be >= 0, got {self.mask_dilate_px}")
+        if self.init_weights and self.vit_posemb not in (None, "learn"):
+            raise ValueError(f"init_weights = {self.init_weights!r} (openpi's pi0.5) has learned ViT position "
+                             f"embeddings; vit_posemb = {self.vit_posemb!r} has none to load them into. Drop "
+                             "--vit-posemb (or pass learn) to start from openpi's weights")
         if self.init_weights and self.tokenizer == "byte":
             raise ValueError(f"init_weights = {self.init_weights!r} (openpi's pi0.5) reads prompts in PaliGemma's "
                              f"SentencePiece vocabulary, but tokenizer = 'byte' would feed it byte ids (id 1 is "

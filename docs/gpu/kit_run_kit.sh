@@ -114,7 +114,10 @@ bench_serving() {  # KIT_SERVING_ARGS: '|'-separated argument sets, one run each
         dev=(); [ "$d" != default ] && dev=(--retarget-device "$d")
         log "bench_serving --model pi05 --target $t --iters $KIT_ITERS ${dev[*]} $a"
         # shellcheck disable=SC2086  # $a: extra bench_serving.py arguments, e.g. --no-chain
-        timeout "$KIT_SERVING_TIMEOUT" "$PY" experiments/bench_serving.py --model pi05 --target "$t" --iters "$KIT_ITERS" \
+        # one persistent compile cache across the runs: a later variant recompiles only what differs (src2trg);
+        # bench_serving reports its first (compiling) request apart, so the medians do not change
+        JAX_COMPILATION_CACHE_DIR=${KIT_JAX_CACHE:-/tmp/kit_jax_cache} JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \
+          timeout "$KIT_SERVING_TIMEOUT" "$PY" experiments/bench_serving.py --model pi05 --target "$t" --iters "$KIT_ITERS" \
           ${dev[@]+"${dev[@]}"} $a || rc=$?
       done
     done
@@ -122,24 +125,27 @@ bench_serving() {  # KIT_SERVING_ARGS: '|'-separated argument sets, one run each
   return $rc
 }
 
-bench_table() {  # issue 21: the whole 4 x 4 x 12 table for the `debug` policy on this machine (16 cores + GPU)
+bench_table() {  # issue 21: the whole 4 x 4 x 12 table for an untrained policy on this machine (16 cores + GPU)
+  # KIT_TABLE_MODEL: its model config (debug: the CPU table's policy; tiny: the issue's goal), trained 2 steps
+  local model=${KIT_TABLE_MODEL:-debug} run
   local left=${KIT_TABLE_TIMEOUT:-420} t0=$SECONDS
+  run=out/train/table_$model
   if [ -n "${KIT_DEADLINE_S:-}" ]; then left=$((KIT_DEADLINE_S - SECONDS - 10)); fi
   [ "$left" -lt 120 ] && { log "no time left for the table ($left s)"; return 1; }
-  if ls -d out/train/debug_table/[0-9]* >/dev/null 2>&1; then log "debug_table run present: kept"; else
-    log "train debug_cloak for 2 steps (the fixture; the CPU table's policy)"
-    JAX_PLATFORMS=cpu timeout 240 "$PY" experiments/train.py --config debug_cloak --num-train-steps 2 \
-      --checkpoint-dir out/train/debug_table --overwrite --no-progress 2>&1 | tail -2
-    ls -d out/train/debug_table/[0-9]* >/dev/null 2>&1 || { log "no debug_table checkpoint"; return 1; }
+  if ls -d $run/[0-9]* >/dev/null 2>&1; then log "$run present: kept"; else
+    log "train debug_cloak --model $model for 2 steps (the fixture)"
+    JAX_PLATFORMS=cpu timeout 240 "$PY" experiments/train.py --config debug_cloak --model "$model" --num-train-steps 2 \
+      --checkpoint-dir $run --overwrite --no-progress 2>&1 | tail -2
+    ls -d $run/[0-9]* >/dev/null 2>&1 || { log "no $run checkpoint"; return 1; }
   fi
   left=$((left - (SECONDS - t0)))
   log "evaluate it: 4 x 4 x 12, --workers ${KIT_TABLE_WORKERS:-16} --batch ${KIT_TABLE_BATCH:-12}, JAX on ${KIT_TABLE_PLATFORM:-cuda}, $left s"
   XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_PLATFORMS=${KIT_TABLE_PLATFORM:-cuda} timeout "$left" "$PY" \
-    experiments/evaluate.py --run out/train/debug_table --out out/eval/debug_table --overwrite \
-    --workers "${KIT_TABLE_WORKERS:-16}" --batch "${KIT_TABLE_BATCH:-12}" --no-filmstrips ${KIT_TABLE_ARGS:-} 2>&1 | grep -v "evaluate debug_table:" | tail -30
+    experiments/evaluate.py --run $run --out out/eval/table_$model --overwrite \
+    --workers "${KIT_TABLE_WORKERS:-16}" --batch "${KIT_TABLE_BATCH:-12}" --no-filmstrips ${KIT_TABLE_ARGS:-} 2>&1 | grep -v "evaluate table_$model:" | tail -30
   local rc=${PIPESTATUS[0]}
-  log "table: $(wc -l < out/eval/debug_table/results.jsonl 2>/dev/null) trials written (rc $rc)"
-  cp out/eval/debug_table/results.jsonl "$OUT/table_debug.jsonl" 2>/dev/null
+  log "table: $(wc -l < out/eval/table_$model/results.jsonl 2>/dev/null) trials written (rc $rc)"
+  cp out/eval/table_$model/results.jsonl "$OUT/table_$model.jsonl" 2>/dev/null
   return "$rc"
 }
 
@@ -190,7 +196,7 @@ bench_generalize() {  # issue 22: does the image reading transfer to unseen scen
     XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_GEN_S:-420}" "$PY" \
       docs/sim/overfit_first_frames.py --data "$KIT_DATA" --out "out/overfit/gen_$m" --model "${KIT_GEN_MODEL:-sim}" \
       --batch-size "${KIT_GEN_BATCH:-64}" --learning-rate "${KIT_GEN_LR:-3e-4}" --steps "${KIT_GEN_STEPS:-2000}" \
-      --episodes "${KIT_GEN_EPISODES:-0}" --own-prompts --held-out "${KIT_GEN_HELD_OUT:-64}" $b \
+      --episodes "${KIT_GEN_EPISODES:-0}" --own-prompts --held-out "${KIT_GEN_HELD_OUT:-64}" $b ${KIT_GEN_ARGS:-} \
       > "$OUT/gen_$m.log" 2>&1 < /dev/null &
   done
   wait

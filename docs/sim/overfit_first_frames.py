@@ -91,6 +91,8 @@ def main(argv=None) -> int:
     ap.add_argument("--learning-rate", type=float, default=1e-3)
     ap.add_argument("--action-horizon", type=int, default=16, help="the model's chunk length (the debug model's own "
                     "is 4, over which the first frames' chunks barely differ: 4 % of the 16-step spread)")
+    ap.add_argument("--posemb", default=None, choices=["learn", "sincos2d"], help="the ViT's position embeddings "
+                    "(TrainConfig.vit_posemb; default: the model's, learned)")
     ap.add_argument("--blank", action="store_true", help="control: every image one constant frame")
     ap.add_argument("--variant", default="nomask", help="the debug config's variant (default nomask: the cloak "
                     "variant's wrist mask differs per episode with its T_ee_cam, so a model can tell the samples "
@@ -109,7 +111,8 @@ def main(argv=None) -> int:
         dataset_dir=None, make_fixture=False, checkpoint_dir=a.out, overwrite=True, batch_size=B,
         num_train_steps=a.steps, learning_rate=a.learning_rate, warmup_steps=min(50, a.steps - 1), decay_steps=a.steps, ema_decay=None,
         val_interval=max(a.steps // 4, 1), save_interval=a.steps,
-        image_augment=a.augment, log_interval=50, progress=True, action_horizon=a.action_horizon)
+        image_augment=a.augment, log_interval=50, progress=True, action_horizon=a.action_horizon,
+        vit_posemb=a.posemb)
     make = lambda split, n_eps: samples(a.data, n_eps, a.frames, a.blank, config.model_config().max_token_len,  # noqa: E731
                                         not a.absolute, split, a.own_prompts, a.prompt_match)
     rows = make("train", a.episodes)
