@@ -1,0 +1,175 @@
+"""Can a from-scratch ViT find the named object in a new scene? Regress its table position directly.
+
+The policy's failure to generalize (`overfit_first_frames.py`: images no better than blank on
+unseen scenes, while `privileged_first_chunk.py` shows the layout would cut the error 3x) is either
+perception (finding the object) or the policy's training signal (flow matching on chunks is a weak
+teacher of perception). This probe takes the training signal away: a ViT of the policy's kind
+(`cloak_jax.model.vit.ViT`, patch 14 at 224 x 224, the exterior camera's letterboxed first frames)
+is trained by plain regression to output the target's (x, y) on the table, told *which* object by
+a perfect parse of the prompt (one-hot task, colour and kind: no language to learn). Scored on
+unseen validation scenes against the per-task mean position. If it localizes on unseen scenes, a
+perception objective would help the policy; if not, from-scratch perception at this data scale is
+the limit.
+
+    python docs/sim/localize_probe.py --data out/data/gen1200 --steps 1500
+    python docs/sim/localize_probe.py --data out/data/gen1200 --steps 1500 --posemb sincos2d
+    python docs/sim/localize_probe.py --data out/data/gen1200 --steps 1500 --blank   # control
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+
+def target_xy(trial: dict) -> np.ndarray:
+    return np.asarray(trial["towel"]["pos"][:2] if trial["task"] == "fold" else trial["objects"][0]["pos"][:2])
+
+
+def name_code(trial: dict, colors: list[str], kinds: list[str], tasks: list[str]) -> np.ndarray:
+    """One-hot task, colour and kind of the prompt's object (the towel: its task only)."""
+    v = np.zeros(len(tasks) + len(colors) + len(kinds), np.float32)
+    v[tasks.index(trial["task"])] = 1
+    if trial["task"] != "fold":
+        o = trial["objects"][0]
+        v[len(tasks) + colors.index(o["color"])] = 1
+        v[len(tasks) + len(colors) + kinds.index(o["kind"])] = 1
+    return v
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--held-out", type=int, default=64)
+    ap.add_argument("--frames", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--learning-rate", type=float, default=1e-3)
+    ap.add_argument("--width", type=int, default=64)
+    ap.add_argument("--depth", type=int, default=2)
+    ap.add_argument("--posemb", default="learn", choices=["learn", "sincos2d"])
+    ap.add_argument("--camera", default="exterior", choices=["exterior", "wrist"])
+    ap.add_argument("--readout", default="pool", choices=["pool", "softargmax"],
+                    help="pool: the attention-pooled token (where the object is must be in its value, from the "
+                    "position embeddings); softargmax: the attention's expected patch row and column (a spatial "
+                    "soft-argmax, as visuomotor policies' spatial softmax)")
+    ap.add_argument("--blank", action="store_true", help="control: every image one constant frame")
+    ap.add_argument("--out", default=None, help="write the result as JSON here")
+    a = ap.parse_args(argv)
+
+    import cloak_jax  # noqa: F401  (its XLA flags before jax starts)
+    import jax
+    import jax.numpy as jnp
+    import optax
+    from flax import nnx
+    from tqdm import tqdm
+
+    from cloak_jax.data import DataConfig, open_episodes
+    from cloak_jax.model import ViTConfig
+    from cloak_jax.model.vit import ViT
+    from cloak_jax.sim import trials
+    from cloak_jax.sim.tasks import TASKS
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from overfit_first_frames import samples
+
+    info = json.loads((Path(a.data) / "meta" / "info.json").read_text())["sim"]
+    tasks, seed = info["tasks"], info["seed"]
+    eps = open_episodes(DataConfig(root=a.data, val_fraction=0.25, delta_actions=True))
+
+    def rows(split, n):
+        chosen = [int(e) for e in eps.episodes(split)]
+        chosen = chosen[:n] if n else chosen
+        tr = [trials.make_trial(tasks[e % len(tasks)], trials.DATA_SEED_BASE + seed, e // len(tasks)) for e in chosen]
+        for e, t in zip(chosen, tr):
+            if eps.episode(e)["prompts"][0] != t["prompt"]:
+                raise SystemExit(f"episode {e}: its prompt is not its trial's (not a sim_demos.generate dataset)")
+        return tr, samples(a.data, n, a.frames, a.blank, 128, True, split, True)[a.camera]
+
+    tr_trials, tr_img = rows("train", 0)
+    te_trials, te_img = rows("val", a.held_out)
+    colors = sorted({o["color"] for t in tr_trials + te_trials for o in t["objects"][:1]})
+    kinds = sorted({o["kind"] for t in tr_trials + te_trials for o in t["objects"][:1]})
+    rep = lambda v: np.repeat(np.asarray(v), a.frames, axis=0)  # noqa: E731  frames 0..F-1 of each episode
+    ytr, yte = rep([target_xy(t) for t in tr_trials]), rep([target_xy(t) for t in te_trials])
+    ctr = rep([name_code(t, colors, kinds, list(TASKS)) for t in tr_trials])
+    cte = rep([name_code(t, colors, kinds, list(TASKS)) for t in te_trials])
+    ktr, kte = rep([TASKS.index(t["task"]) for t in tr_trials]), rep([TASKS.index(t["task"]) for t in te_trials])
+    mu, sd = ytr.mean(0), ytr.std(0)
+
+    # the floor: each task's mean target position (what a model that ignores the image can do)
+    base = np.stack([ytr[ktr == k].mean(0) for k in kte])
+    rmse = lambda p, y: float(np.sqrt(np.mean(np.sum((p - y) ** 2, -1))))  # noqa: E731  metres
+
+    class Probe(nnx.Module):
+        def __init__(self, rngs):
+            cfg = ViTConfig(width=a.width, depth=a.depth, mlp_dim=2 * a.width, num_heads=2, posemb=a.posemb)
+            self.vit = ViT(cfg, a.width, dtype=jnp.float32, remat=False, rngs=rngs)
+            self.query = nnx.Linear(ctr.shape[1], a.width, rngs=rngs)
+            self.value = nnx.Linear(ctr.shape[1], a.width, rngs=rngs)
+            self.head = nnx.Sequential(nnx.Linear(2 * a.width, a.width, rngs=rngs), nnx.gelu,
+                                       nnx.Linear(a.width, 2, rngs=rngs))
+
+        def __call__(self, img, code):
+            tok = self.vit(img, None)  # [b, p, w]
+            q = self.query(code)  # which object to look for
+            att = jax.nn.softmax(jnp.einsum("bpw,bw->bp", tok, q) / np.sqrt(a.width), -1)
+            if a.readout == "softargmax":  # the expected (row, col) in [-1, 1], padded to the pooled width
+                g = self.vit.cfg.grid
+                rc = np.stack(np.meshgrid(np.arange(g), np.arange(g), indexing="ij"), -1).reshape(-1, 2) / (g - 1) * 2 - 1
+                pooled = jnp.einsum("bp,pk->bk", att, jnp.asarray(rc, jnp.float32))
+                pooled = jnp.pad(pooled, ((0, 0), (0, a.width - 2)))
+            else:
+                pooled = jnp.einsum("bp,bpw->bw", att, tok)
+            return self.head(jnp.concatenate([pooled, self.value(code)], -1))
+
+    model = Probe(nnx.Rngs(0))
+    opt = nnx.Optimizer(model, optax.adamw(optax.cosine_decay_schedule(a.learning_rate, a.steps)), wrt=nnx.Param)
+    to_in = lambda im: jnp.asarray(im, jnp.float32) / 127.5 - 1.0  # noqa: E731
+
+    @nnx.jit
+    def step(model, opt, img, code, y):
+        def loss_fn(m):
+            return jnp.mean((m(img, code) - y) ** 2)
+        loss, g = nnx.value_and_grad(loss_fn)(model)
+        opt.update(model, g)
+        return loss
+
+    @nnx.jit
+    def predict(model, img, code):
+        return model(img, code)
+
+    def evaluate(img, code):
+        out = [np.asarray(predict(model, to_in(img[i:i + 64]), jnp.asarray(code[i:i + 64])))
+               for i in range(0, len(img), 64)]
+        return np.concatenate(out) * sd + mu
+
+    rs = np.random.default_rng(0)
+    t0, hist = time.perf_counter(), []
+    for s in tqdm(range(1, a.steps + 1), desc="probe"):
+        i = rs.integers(0, len(tr_img), a.batch_size)
+        loss = step(model, opt, to_in(tr_img[i]), jnp.asarray(ctr[i]), jnp.asarray((ytr[i] - mu) / sd))
+        if s % max(a.steps // 5, 1) == 0 or s == a.steps:
+            hist.append({"step": s, "loss": float(loss), "held_out_rmse_m": rmse(evaluate(te_img, cte), yte)})
+            tqdm.write(json.dumps(hist[-1]))
+    sub = rs.choice(len(tr_img), min(256, len(tr_img)), replace=False)
+    res = {"args": {k: v for k, v in vars(a).items() if k != "out"}, "train_samples": len(tr_img),
+           "held_out_samples": len(te_img), "held_out_task_mean_rmse_m": rmse(base, yte),
+           "held_out_rmse_m": hist[-1]["held_out_rmse_m"], "train_rmse_m": rmse(evaluate(tr_img[sub], ctr[sub]), ytr[sub]),
+           "wall_s": round(time.perf_counter() - t0, 1), "history": hist}
+    print(json.dumps({k: v for k, v in res.items() if k != "history"}, indent=1))
+    if a.out:
+        Path(a.out).write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
