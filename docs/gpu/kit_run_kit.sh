@@ -203,6 +203,27 @@ bench_generalize() {  # issue 22: does the image reading transfer to unseen scen
   for m in images blank; do tail -c 600 "$OUT/gen_$m.log" | tr '\r' '\n' | tail -2; done
 }
 
+bench_localize() {  # issue 22: does from-scratch perception transfer with more scenes? (docs/sim/localize_probe.py)
+  # KIT_LOC_SCENES training scenes per task (seed 7), KIT_LOC_HELD (128) held-out per task (seed 8), rendered on the host's cores;
+  # then the probe on the GPU for each KIT_LOC_LIMITS prefix x KIT_LOC_VARIANTS ('|'-separated probe arguments)
+  local n=${KIT_LOC_SCENES:-2500} lim v variants
+  mkdir -p out/scenes
+  [ -f out/scenes/train.npz ] || JAX_PLATFORMS=cpu "$PY" docs/sim/render_scenes.py --per-task "$n" --seed 7 \
+    --workers 16 --out out/scenes/train.npz 2>&1 | tail -1
+  [ -f out/scenes/held.npz ] || JAX_PLATFORMS=cpu "$PY" docs/sim/render_scenes.py --per-task "${KIT_LOC_HELD:-128}" --seed 8 \
+    --workers 16 --out out/scenes/held.npz 2>&1 | tail -1
+  IFS='|' read -ra variants <<< "${KIT_LOC_VARIANTS:---readout pool|--readout softargmax}"
+  for lim in ${KIT_LOC_LIMITS:-840 10000}; do
+    for v in "${variants[@]}"; do
+      log "localize_probe --train-limit $lim $v ${KIT_LOC_ARGS:-}"
+      # shellcheck disable=SC2086
+      JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_LOC_S:-240}" "$PY" docs/sim/localize_probe.py \
+        --train-scenes out/scenes/train.npz --held-out-scenes out/scenes/held.npz --train-limit "$lim" $v \
+        ${KIT_LOC_ARGS:-} 2>&1 | grep -v "probe:" | grep -E "held_out|train_samples|wall_s"
+    done
+  done
+}
+
 # KIT_RUNS: ';'-separated runs "name config [train.py args]", trained side by side, each in out/train/<name>
 # (default: "sim_<v> sim_<v>" per KIT_VARIANTS entry). A sweep, e.g. with the data's split kept:
 #   KIT_RUNS="sim_cloak sim_cloak; dbg_cloak debug_cloak --dataset-dir out/data/sim_tasks --no-make-fixture ..."

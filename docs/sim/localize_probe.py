@@ -14,6 +14,8 @@ the limit.
     python docs/sim/localize_probe.py --data out/data/gen1200 --steps 1500
     python docs/sim/localize_probe.py --data out/data/gen1200 --steps 1500 --posemb sincos2d
     python docs/sim/localize_probe.py --data out/data/gen1200 --steps 1500 --blank   # control
+    # more scenes than demonstrations (render_scenes.py: one frame each, no expert)
+    python docs/sim/localize_probe.py --train-scenes out/scenes/s7.npz --held-out-scenes out/scenes/s8.npz
 """
 
 from __future__ import annotations
@@ -47,7 +49,13 @@ def name_code(trial: dict, colors: list[str], kinds: list[str], tasks: list[str]
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
+    ap.add_argument("--data", default=None, help="a make_dataset.py --sim dataset: its training episodes' first "
+                    "frames train the probe, its first --held-out validation episodes score it")
+    ap.add_argument("--train-scenes", default=None, help="render_scenes.py output to train on instead of --data's "
+                    "episodes (one frame per scene)")
+    ap.add_argument("--held-out-scenes", default=None, help="render_scenes.py output to score on instead")
+    ap.add_argument("--train-limit", type=int, default=0, help="only the first N training scenes (0: all; tasks "
+                    "are interleaved, so any prefix is balanced)")
     ap.add_argument("--held-out", type=int, default=64)
     ap.add_argument("--frames", type=int, default=4)
     ap.add_argument("--steps", type=int, default=1500)
@@ -72,7 +80,6 @@ def main(argv=None) -> int:
     from flax import nnx
     from tqdm import tqdm
 
-    from cloak_jax.data import DataConfig, open_episodes
     from cloak_jax.model import ViTConfig
     from cloak_jax.model.vit import ViT
     from cloak_jax.sim import trials
@@ -81,28 +88,40 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from overfit_first_frames import samples
 
-    info = json.loads((Path(a.data) / "meta" / "info.json").read_text())["sim"]
-    tasks, seed = info["tasks"], info["seed"]
-    eps = open_episodes(DataConfig(root=a.data, val_fraction=0.25, delta_actions=True))
+    def scenes(path):  # (trials, images, frames per trial)
+        z = np.load(path)
+        return json.loads(str(z["trials"])), z[a.camera], 1
 
     def rows(split, n):
+        from cloak_jax.data import DataConfig, open_episodes
+
+        if a.data is None:
+            raise SystemExit("pass --data (a dataset), or both --train-scenes and --held-out-scenes")
+        info = json.loads((Path(a.data) / "meta" / "info.json").read_text())["sim"]
+        tasks, seed = info["tasks"], info["seed"]
+        eps = open_episodes(DataConfig(root=a.data, val_fraction=0.25, delta_actions=True))
         chosen = [int(e) for e in eps.episodes(split)]
         chosen = chosen[:n] if n else chosen
         tr = [trials.make_trial(tasks[e % len(tasks)], trials.DATA_SEED_BASE + seed, e // len(tasks)) for e in chosen]
         for e, t in zip(chosen, tr):
             if eps.episode(e)["prompts"][0] != t["prompt"]:
                 raise SystemExit(f"episode {e}: its prompt is not its trial's (not a sim_demos.generate dataset)")
-        return tr, samples(a.data, n, a.frames, a.blank, 128, True, split, True)[a.camera]
+        return tr, samples(a.data, n, a.frames, a.blank, 128, True, split, True)[a.camera], a.frames
 
-    tr_trials, tr_img = rows("train", 0)
-    te_trials, te_img = rows("val", a.held_out)
+    tr_trials, tr_img, ftr = scenes(a.train_scenes) if a.train_scenes else rows("train", 0)
+    te_trials, te_img, fte = scenes(a.held_out_scenes) if a.held_out_scenes else rows("val", a.held_out)
+    if a.train_limit:
+        tr_trials, tr_img = tr_trials[: a.train_limit], tr_img[: a.train_limit * ftr]
+    if a.blank:
+        tr_img, te_img = np.full_like(tr_img, 128), np.full_like(te_img, 128)
     colors = sorted({o["color"] for t in tr_trials + te_trials for o in t["objects"][:1]})
     kinds = sorted({o["kind"] for t in tr_trials + te_trials for o in t["objects"][:1]})
-    rep = lambda v: np.repeat(np.asarray(v), a.frames, axis=0)  # noqa: E731  frames 0..F-1 of each episode
-    ytr, yte = rep([target_xy(t) for t in tr_trials]), rep([target_xy(t) for t in te_trials])
-    ctr = rep([name_code(t, colors, kinds, list(TASKS)) for t in tr_trials])
-    cte = rep([name_code(t, colors, kinds, list(TASKS)) for t in te_trials])
-    ktr, kte = rep([TASKS.index(t["task"]) for t in tr_trials]), rep([TASKS.index(t["task"]) for t in te_trials])
+    rep = lambda v, f: np.repeat(np.asarray(v), f, axis=0)  # noqa: E731  frames 0..F-1 of each episode
+    ytr, yte = rep([target_xy(t) for t in tr_trials], ftr), rep([target_xy(t) for t in te_trials], fte)
+    ctr = rep([name_code(t, colors, kinds, list(TASKS)) for t in tr_trials], ftr)
+    cte = rep([name_code(t, colors, kinds, list(TASKS)) for t in te_trials], fte)
+    ktr = rep([TASKS.index(t["task"]) for t in tr_trials], ftr)
+    kte = rep([TASKS.index(t["task"]) for t in te_trials], fte)
     mu, sd = ytr.mean(0), ytr.std(0)
 
     # the floor: each task's mean target position (what a model that ignores the image can do)
