@@ -171,9 +171,36 @@ def generate(root: Path, n_per_task: int, seed: int = 0, tasks=None, workers: in
         check_task(t)
     if seed < 0:
         raise ValueError(f"seed must be >= 0 (trial seeds {seed} + DATA_SEED_BASE stay clear of the test set)")
-    jobs = [(t, seed, i) for i in range(n_per_task) for t in tasks]  # tasks interleaved: any prefix is balanced
+    jobs = [(t, seed, i) for i in range(n_per_task) for t in tasks]  # tasks interleaved (episode_trials inverts it)
     info = {"n_per_task": n_per_task, "seed": seed, "tasks": tasks}
     return write_dataset(root, _one, jobs, "sim", info, workers, progress)
 
 
-__all__ = ["generate", "make_episode"]
+def episode_trials(root: str | Path, episodes) -> list[dict]:
+    """The simulator trials that episodes `episodes` of a `generate`d dataset at `root` started from.
+
+    `generate` writes job e as episode e, the jobs interleaving the tasks: task `tasks[e % T]`,
+    trial index `e // T`, trial seed `DATA_SEED_BASE + seed`. Each episode's recorded prompt is
+    checked against its trial's, so a dataset of another generator version is refused."""
+    import json
+
+    from cloak_jax.data.lerobot import read_meta
+    from cloak_jax.sim import trials
+
+    root = Path(root)
+    info = json.loads((root / "meta" / "info.json").read_text()).get("sim")
+    if info is None:
+        raise ValueError(f"{root} is not a make_dataset.py --sim dataset (meta/info.json has no 'sim' entry)")
+    tasks, seed = info["tasks"], info["seed"]
+    prompts = {int(r["episode_index"]): str(r["tasks"][0]) for r in read_meta(root).episodes}
+    out = []
+    for e in (int(x) for x in episodes):
+        trial = trials.make_trial(tasks[e % len(tasks)], trials.DATA_SEED_BASE + seed, e // len(tasks))
+        if prompts.get(e) != trial["prompt"]:
+            raise ValueError(f"{root} episode {e}: prompt {prompts.get(e)!r} is not its trial's {trial['prompt']!r} "
+                             "(written by another version of the trial generator: regenerate the dataset)")
+        out.append(trial)
+    return out
+
+
+__all__ = ["episode_trials", "generate", "make_episode"]

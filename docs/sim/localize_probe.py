@@ -82,7 +82,6 @@ def main(argv=None) -> int:
 
     from cloak_jax.model import ViTConfig
     from cloak_jax.model.vit import ViT
-    from cloak_jax.sim import trials
     from cloak_jax.sim.tasks import TASKS
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -94,18 +93,13 @@ def main(argv=None) -> int:
 
     def rows(split, n):
         from cloak_jax.data import DataConfig, open_episodes
+        from cloak_jax.data.sim_demos import episode_trials
 
         if a.data is None:
             raise SystemExit("pass --data (a dataset), or both --train-scenes and --held-out-scenes")
-        info = json.loads((Path(a.data) / "meta" / "info.json").read_text())["sim"]
-        tasks, seed = info["tasks"], info["seed"]
         eps = open_episodes(DataConfig(root=a.data, val_fraction=0.25, delta_actions=True))
         chosen = [int(e) for e in eps.episodes(split)]
-        chosen = chosen[:n] if n else chosen
-        tr = [trials.make_trial(tasks[e % len(tasks)], trials.DATA_SEED_BASE + seed, e // len(tasks)) for e in chosen]
-        for e, t in zip(chosen, tr):
-            if eps.episode(e)["prompts"][0] != t["prompt"]:
-                raise SystemExit(f"episode {e}: its prompt is not its trial's (not a sim_demos.generate dataset)")
+        tr = episode_trials(a.data, chosen[:n] if n else chosen)
         return tr, samples(a.data, n, a.frames, a.blank, 128, True, split, True)[a.camera], a.frames
 
     tr_trials, tr_img, ftr = scenes(a.train_scenes) if a.train_scenes else rows("train", 0)

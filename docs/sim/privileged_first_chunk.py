@@ -11,9 +11,8 @@ not, and the gap is what reading is worth; if it lands near the floor, the first
 things the layout does not give (the expert's noise, the camera) and the test is insensitive.
 
 Predictors (fit on the training episodes, per task): k-nearest-neighbour over the layout features
-(k = 1, 4, 16), and ridge regression on their quadratic features. The dataset's episode e is job
-e of `sim_demos.generate` (tasks interleaved): task TASKS[e % 4], trial index e // 4, trial seed
-DATA_SEED_BASE + the dataset's seed; every episode's prompt is checked against its trial's.
+(k = 1, 4, 16), and ridge regression on their quadratic features. Each episode's trial comes from
+`cloak_jax.data.sim_demos.episode_trials` (which checks its prompt against the trial's).
 
     python docs/sim/privileged_first_chunk.py --data out/data/gen1200 --held-out 64
 """
@@ -73,26 +72,19 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
 
     from cloak_jax.data import DataConfig, open_episodes
-    from cloak_jax.sim import trials
+    from cloak_jax.data.sim_demos import episode_trials
     from cloak_jax.sim.tasks import TASKS
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from overfit_first_frames import samples  # the test's own rows: the same targets, split and order
 
-    info = json.loads((Path(a.data) / "meta" / "info.json").read_text())["sim"]
-    tasks, seed = info["tasks"], info["seed"]
     eps = open_episodes(DataConfig(root=a.data, val_fraction=0.25, delta_actions=True))
 
     def rows(split, n):
         chosen = [int(e) for e in eps.episodes(split)]
         chosen = chosen[:n] if n else chosen
         X, T = [], []
-        for e in chosen:
-            trial = trials.make_trial(tasks[e % len(tasks)], trials.DATA_SEED_BASE + seed, e // len(tasks))
-            prompt = eps.episode(e)["prompts"][0]
-            if prompt != trial["prompt"]:
-                raise SystemExit(f"episode {e}: prompt {prompt!r} is not its trial's {trial['prompt']!r} (not a "
-                                 "sim_demos.generate dataset, or another generator version)")
+        for trial in episode_trials(a.data, chosen):
             for t in range(a.frames):
                 X.append(np.r_[layout(trial), t])
                 T.append(TASKS.index(trial["task"]))

@@ -31,3 +31,26 @@ def test_demo_episode_records_the_executed_expert():
     w = ep["videos"][lay.wrist]
     assert w.shape == (n, 180, 320, 3) and w.dtype == np.uint8 and w.std() > 10
     assert ep["task"].startswith(("Remove", "Take"))
+
+
+def test_episode_trials_inverts_generate_and_refuses_other_datasets(tmp_path):
+    import json
+
+    import pytest
+
+    from cloak_jax.sim import trials
+
+    root = sim_demos.generate(tmp_path / "d", 1, seed=3, tasks=["move", "remove"], progress=False)
+    got = sim_demos.episode_trials(root, [1, 0])
+    assert got == [trials.make_trial("remove", trials.DATA_SEED_BASE + 3, 0),
+                   trials.make_trial("move", trials.DATA_SEED_BASE + 3, 0)]
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info["sim"]["seed"] = 4  # another seed's trials: the recorded prompts no longer match
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="is not its trial's"):
+        sim_demos.episode_trials(root, [0])
+    del info["sim"]
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="not a make_dataset.py --sim dataset"):
+        sim_demos.episode_trials(root, [0])
