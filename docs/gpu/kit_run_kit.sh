@@ -212,7 +212,7 @@ bench_localize() {  # issue 22: does from-scratch perception transfer with more 
     --workers 16 --out out/scenes/train.npz 2>&1 | tail -1
   [ -f out/scenes/held.npz ] || JAX_PLATFORMS=cpu "$PY" docs/sim/render_scenes.py --per-task "${KIT_LOC_HELD:-128}" --seed 8 \
     --workers 16 --out out/scenes/held.npz 2>&1 | tail -1
-  IFS='|' read -ra variants <<< "${KIT_LOC_VARIANTS:---readout pool|--readout softargmax}"
+  IFS='|' read -ra variants <<< "${KIT_LOC_VARIANTS:---camera exterior|--camera wrist}"
   for lim in ${KIT_LOC_LIMITS:-840 10000}; do
     for v in "${variants[@]}"; do
       log "localize_probe --train-limit $lim $v ${KIT_LOC_ARGS:-}"
