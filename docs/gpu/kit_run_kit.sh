@@ -206,10 +206,18 @@ bench_generalize() {  # issue 22: does the image reading transfer to unseen scen
 bench_localize() {  # issue 22: does from-scratch perception transfer with more scenes? (docs/sim/localize_probe.py)
   # KIT_LOC_SCENES training scenes per task (seed 7), KIT_LOC_HELD (128) held-out per task (seed 8), rendered on the host's cores;
   # then the probe on the GPU for each KIT_LOC_LIMITS prefix x KIT_LOC_VARIANTS ('|'-separated probe arguments)
-  local n=${KIT_LOC_SCENES:-2500} lim v variants
+  # rendered in chunks of KIT_LOC_CHUNK per task, each kept once written: a call cut short resumes on a warm machine
+  local n=${KIT_LOC_SCENES:-2500} c=${KIT_LOC_CHUNK:-500} first lim v variants files
   mkdir -p out/scenes
-  [ -f out/scenes/train.npz ] || JAX_PLATFORMS=cpu "$PY" docs/sim/render_scenes.py --per-task "$n" --seed 7 \
-    --workers 16 --out out/scenes/train.npz 2>&1 | tail -1
+  for ((first = 0; first < n; first += c)); do
+    [ -f "out/scenes/train_$first.npz" ] && continue
+    if [ -n "${KIT_DEADLINE_S:-}" ] && [ $((KIT_DEADLINE_S - SECONDS)) -lt 150 ]; then
+      log "deadline: scenes rendered up to $first per task; call again on the warm machine to go on"; return 0
+    fi
+    JAX_PLATFORMS=cpu "$PY" docs/sim/render_scenes.py --per-task $((first + c > n ? n - first : c)) --first "$first" \
+      --seed 7 --workers 16 --out "out/scenes/train_$first.npz" 2>&1 | tail -1
+  done
+  files=$(for ((first = 0; first < n; first += c)); do echo "out/scenes/train_$first.npz"; done)
   [ -f out/scenes/held.npz ] || JAX_PLATFORMS=cpu "$PY" docs/sim/render_scenes.py --per-task "${KIT_LOC_HELD:-128}" --seed 8 \
     --workers 16 --out out/scenes/held.npz 2>&1 | tail -1
   IFS='|' read -ra variants <<< "${KIT_LOC_VARIANTS:---camera exterior|--camera wrist}"
@@ -218,7 +226,7 @@ bench_localize() {  # issue 22: does from-scratch perception transfer with more 
       log "localize_probe --train-limit $lim $v ${KIT_LOC_ARGS:-}"
       # shellcheck disable=SC2086
       JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_LOC_S:-240}" "$PY" docs/sim/localize_probe.py \
-        --train-scenes out/scenes/train.npz --held-out-scenes out/scenes/held.npz --train-limit "$lim" $v \
+        --train-scenes $files --held-out-scenes out/scenes/held.npz --train-limit "$lim" $v \
         ${KIT_LOC_ARGS:-} 2>&1 | grep -v "probe:" | grep -E "held_out|train_samples|wall_s"
     done
   done

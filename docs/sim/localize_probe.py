@@ -51,8 +51,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None, help="a make_dataset.py --sim dataset: its training episodes' first "
                     "frames train the probe, its first --held-out validation episodes score it")
-    ap.add_argument("--train-scenes", default=None, help="render_scenes.py output to train on instead of --data's "
-                    "episodes (one frame per scene)")
+    ap.add_argument("--train-scenes", nargs="+", default=None, help="render_scenes.py outputs to train on instead "
+                    "of --data's episodes (one frame per scene; several files are joined in order)")
     ap.add_argument("--held-out-scenes", default=None, help="render_scenes.py output to score on instead")
     ap.add_argument("--train-limit", type=int, default=0, help="only the first N training scenes (0: all; tasks "
                     "are interleaved, so any prefix is balanced)")
@@ -87,9 +87,9 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from overfit_first_frames import samples
 
-    def scenes(path):  # (trials, images, frames per trial)
-        z = np.load(path)
-        return json.loads(str(z["trials"])), z[a.camera], 1
+    def scenes(paths):  # (trials, images, frames per trial) of one or more render_scenes.py files
+        zs = [np.load(p) for p in ([paths] if isinstance(paths, str) else paths)]
+        return sum((json.loads(str(z["trials"])) for z in zs), []), np.concatenate([z[a.camera] for z in zs]), 1
 
     def rows(split, n):
         from cloak_jax.data import DataConfig, open_episodes

@@ -68,7 +68,9 @@ def main(argv=None) -> int:
     batch = LetterboxImages(224).map({"exterior": np.stack([o[1] for o in out]), "wrist": np.stack([o[2] for o in out])})
     path = Path(a.out)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, exterior=batch["exterior"], wrist=batch["wrist"], trials=json.dumps([o[0] for o in out]))
+    tmp = path.with_name(path.name + ".part.npz")  # written whole, then renamed: a killed run leaves no .npz
+    np.savez(tmp, exterior=batch["exterior"], wrist=batch["wrist"], trials=json.dumps([o[0] for o in out]))
+    tmp.replace(path)
     print(f"{len(out)} scenes -> {path} ({path.stat().st_size / 1e6:.0f} MB)")
     return 0
 
