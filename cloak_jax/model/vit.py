@@ -2,7 +2,8 @@
 
 Architecture (big_vision / openpi `siglip.py`, So400m/14 at pi05 size): 14x14 patch embedding
 (conv, stride 14), learned position embeddings (or fixed 2D sine-cosine ones: `ViTConfig.posemb`),
-pre-LayerNorm blocks (MHA with biases, GELU MLP), final LayerNorm, no pooling, a Dense head to the backbone width.
+pre-LayerNorm blocks (MHA with biases, GELU MLP), final LayerNorm, no pooling, a Dense head to the
+backbone width.
 
 Masking: `patch_mask[b, p]` True = masked. Every block's attention reads only unmasked keys
 (`attention.attention`). A masked patch's pixels enter only its own token (patch embedding,
