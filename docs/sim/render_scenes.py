@@ -25,13 +25,15 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 
-def render_one(job: tuple[str, int, int]) -> tuple[dict, np.ndarray, np.ndarray]:
-    task, seed, index = job
+def render_one(job: tuple[str, int, int, bool]) -> tuple[dict, np.ndarray, np.ndarray]:
+    task, seed, index, fixed_look = job
     from cloak_jax import robots
     from cloak_jax.sim import trials
     from cloak_jax.sim.env import SimEnv
 
     trial = trials.make_trial(task, trials.DATA_SEED_BASE + seed, index)
+    if fixed_look:  # one table texture, lighting and exterior camera pose for every scene (the control)
+        trial = {**trial, "scene_seed": 0}
     env = SimEnv(robots.load(robots.SOURCE), trial)
     try:
         obs = env.observe()
@@ -46,6 +48,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, required=True, help="the make_dataset.py --seed whose scenes these are")
     ap.add_argument("--first", type=int, default=0, help="start at scene index FIRST of each task")
     ap.add_argument("--workers", type=int, default=0, help="processes (0: this one)")
+    ap.add_argument("--fixed-look", action="store_true", help="control: every scene with scene_seed 0 (the same "
+                    "table texture, lights and exterior camera), so only the objects tell scenes apart")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     if a.per_task < 1 or a.seed < 0:
@@ -57,7 +61,7 @@ def main(argv=None) -> int:
     from cloak_jax.data.pipeline import LetterboxImages
     from cloak_jax.sim.tasks import TASKS
 
-    jobs = [(t, a.seed, a.first + i) for i in range(a.per_task) for t in TASKS]  # interleaved, as sim_demos
+    jobs = [(t, a.seed, a.first + i, a.fixed_look) for i in range(a.per_task) for t in TASKS]  # as sim_demos
     if a.workers > 0:
         import multiprocessing as mp
 
