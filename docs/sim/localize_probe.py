@@ -100,13 +100,13 @@ def main(argv=None) -> int:
         eps = open_episodes(DataConfig(root=a.data, val_fraction=0.25, delta_actions=True))
         chosen = [int(e) for e in eps.episodes(split)]
         tr = episode_trials(a.data, chosen[:n] if n else chosen)
-        return tr, samples(a.data, n, a.frames, a.blank, 128, True, split, True)[a.camera], a.frames
+        return tr, samples(a.data, n, a.frames, False, 128, True, split, True)[a.camera], a.frames
 
     tr_trials, tr_img, ftr = scenes(a.train_scenes) if a.train_scenes else rows("train", 0)
     te_trials, te_img, fte = scenes(a.held_out_scenes) if a.held_out_scenes else rows("val", a.held_out)
     if a.train_limit:
         tr_trials, tr_img = tr_trials[: a.train_limit], tr_img[: a.train_limit * ftr]
-    if a.blank:
+    if a.blank:  # one place for both sources (dataset frames and rendered scenes)
         tr_img, te_img = np.full_like(tr_img, 128), np.full_like(te_img, 128)
     colors = sorted({o["color"] for t in tr_trials + te_trials for o in t["objects"][:1]})
     kinds = sorted({o["kind"] for t in tr_trials + te_trials for o in t["objects"][:1]})
