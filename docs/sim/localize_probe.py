@@ -16,6 +16,8 @@ the limit.
     python docs/sim/localize_probe.py --data out/data/gen1200 --steps 1500 --blank   # control
     # more scenes than demonstrations (render_scenes.py: one frame each, no expert)
     python docs/sim/localize_probe.py --train-scenes out/scenes/s7.npz --held-out-scenes out/scenes/s8.npz
+    # the inductive-bias control: a small CNN to a 14 x 14 grid instead of the ViT, same readout
+    python docs/sim/localize_probe.py --data out/data/gen1200 --camera wrist --encoder cnn
 """
 
 from __future__ import annotations
@@ -69,6 +71,9 @@ def main(argv=None) -> int:
                     help="pool: the attention-pooled token (where the object is must be in its value, from the "
                     "position embeddings); softargmax: the attention's expected patch row and column (a spatial "
                     "soft-argmax, as visuomotor policies' spatial softmax)")
+    ap.add_argument("--encoder", default="vit", choices=["vit", "cnn"],
+                    help="vit: the policy's kind (patch 14, attention); cnn: the inductive-bias control, four "
+                    "3x3 stride-2 convolutions to a 14 x 14 grid of --width features (the ViT's: 16 x 16) (no attention)")
     ap.add_argument("--blank", action="store_true", help="control: every image one constant frame")
     ap.add_argument("--out", default=None, help="write the result as JSON here")
     a = ap.parse_args(argv)
@@ -125,18 +130,30 @@ def main(argv=None) -> int:
     class Probe(nnx.Module):
         def __init__(self, rngs):
             cfg = ViTConfig(width=a.width, depth=a.depth, mlp_dim=2 * a.width, num_heads=2, posemb=a.posemb)
-            self.vit = ViT(cfg, a.width, dtype=jnp.float32, remat=False, rngs=rngs)
+            self.grid = cfg.grid if a.encoder == "vit" else 14
+            if a.encoder == "vit":
+                self.vit = ViT(cfg, a.width, dtype=jnp.float32, remat=False, rngs=rngs)
+            else:  # 224 -> 112 -> 56 -> 28 -> 14, each conv with GELU; +learned position embedding per cell
+                ch = [3, a.width // 2, a.width // 2, a.width, a.width]
+                self.convs = nnx.List([nnx.Conv(ch[i], ch[i + 1], (3, 3), strides=2, rngs=rngs) for i in range(4)])
+                self.pos = nnx.Param(0.02 * jax.random.normal(rngs.params(), (14 * 14, a.width)))
             self.query = nnx.Linear(ctr.shape[1], a.width, rngs=rngs)
             self.value = nnx.Linear(ctr.shape[1], a.width, rngs=rngs)
             self.head = nnx.Sequential(nnx.Linear(2 * a.width, a.width, rngs=rngs), nnx.gelu,
                                        nnx.Linear(a.width, 2, rngs=rngs))
 
         def __call__(self, img, code):
-            tok = self.vit(img, None)  # [b, p, w]
+            if a.encoder == "vit":
+                tok = self.vit(img, None)  # [b, p, w]
+            else:
+                x = img
+                for c in self.convs:
+                    x = nnx.gelu(c(x))
+                tok = x.reshape(x.shape[0], -1, x.shape[-1]) + self.pos[...]
             q = self.query(code)  # which object to look for
             att = jax.nn.softmax(jnp.einsum("bpw,bw->bp", tok, q) / np.sqrt(a.width), -1)
             if a.readout == "softargmax":  # the expected (row, col) in [-1, 1], padded to the pooled width
-                g = self.vit.cfg.grid
+                g = self.grid
                 rc = np.stack(np.meshgrid(np.arange(g), np.arange(g), indexing="ij"), -1).reshape(-1, 2) / (g - 1) * 2 - 1
                 pooled = jnp.einsum("bp,pk->bk", att, jnp.asarray(rc, jnp.float32))
                 pooled = jnp.pad(pooled, ((0, 0), (0, a.width - 2)))
