@@ -5,6 +5,8 @@
     python experiments/evaluate.py --run still --out out/eval/still --workers 2
     # a trained run (a --checkpoint-dir of experiments/train.py) on two robots
     python experiments/evaluate.py --run out/train/debug_cloak --embodiments franka_robotiq franka_umi --out out/eval/debug
+    # a policy server (experiments/serve_policy.py) through the wire, on the robot it serves
+    python experiments/evaluate.py --server ws://127.0.0.1:8000 --out out/eval/served
     # one table + bar figure over several evaluations
     python experiments/evaluate.py --combine out/eval/oracle out/eval/still --out out/eval/summary
 
@@ -61,6 +63,9 @@ REFERENCE = ("oracle", "still")
 def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--run", help="a training run's checkpoint dir, or 'oracle' / 'still'")
+    p.add_argument("--server", help="a policy server's ws://host:port instead of --run: the trials run on the "
+                   "robot it serves, one connection (one episode) per environment")
+    p.add_argument("--api-key", default=os.environ.get("CLOAK_SERVE_API_KEY"), help="the --server's API key")
     p.add_argument("--combine", nargs="+", help="evaluation dirs to merge into one table + figure (no trials run)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--embodiments", nargs="+", default=None, help=f"default: all ({', '.join(robots.names())})")
@@ -81,8 +86,8 @@ def parse(argv=None) -> argparse.Namespace:
     g.add_argument("--resume", action="store_true", help="continue a killed run in --out (same run only)")
     g.add_argument("--overwrite", action="store_true", help="delete --out's results first")
     a = p.parse_args(argv)
-    if (a.run is None) == (a.combine is None):
-        p.error("give exactly one of --run or --combine")
+    if sum(x is not None for x in (a.run, a.server, a.combine)) != 1:
+        p.error("give exactly one of --run, --server or --combine")
     return a
 
 
@@ -103,14 +108,36 @@ def check_run(run: str) -> None:
                          f"{WEIGHTS_DIR}/{WEIGHTS_INDEX}); train it first")
 
 
+def server_metadata(a) -> dict:
+    """The --server's metadata (it must answer, and be a cloak-jax policy server)."""
+    from cloak_jax.serving.client import PolicyClient, ServerError
+
+    try:
+        with PolicyClient(a.server, api_key=a.api_key, timeout=30) as c:
+            meta = dict(c.metadata)
+    except (OSError, ServerError, TimeoutError) as e:
+        raise SystemExit(f"--server {a.server}: no policy server answered ({type(e).__name__}: {e}); start one with "
+                         f"experiments/serve_policy.py, or check the address and --api-key") from None
+    if meta.get("server") != "cloak-jax" or "target" not in meta:
+        raise SystemExit(f"--server {a.server}: not a cloak-jax policy server (metadata {sorted(meta)}); the "
+                         f"simulator needs its qpos_actions replies")
+    return meta
+
+
 def load_trials(a) -> tuple[list[dict], str]:
+    for flag, v in (("--trials-per-task", a.trials_per_task), ("--first", a.first)):
+        if v is not None and v < 1:
+            raise SystemExit(f"{flag} {v}: give a positive number (or leave it out)")
     if a.trials in ("test", "validation"):
         ts, name = trials_mod.standard(a.trials, a.trials_per_task), a.trials
     else:
+        if a.trials_per_task is not None:
+            raise SystemExit(f"--trials-per-task is for the standard sets (test, validation); {a.trials} is a "
+                             "file and holds its own trials")
         try:
             ts = trials_mod.load(a.trials)
-        except ValueError as e:
-            raise SystemExit(str(e)) from None
+        except (ValueError, OSError) as e:
+            raise SystemExit(f"--trials {a.trials}: {e}") from None
         name = str(Path(a.trials).resolve())
     ts = [t for t in ts if t["task"] in a.tasks]
     if a.first is not None:
@@ -135,13 +162,21 @@ def _policy(run: str, emb, horizon: int, batch: int = 1, state_tokens: bool = Tr
                        state_tokens=state_tokens)
 
 
-def _batched(run: str, emb, horizon: int, n: int, batch: int, cache: dict, state_tokens: bool = True):
+def _batched(run: str, emb, horizon: int, n: int, batch: int, cache: dict, state_tokens: bool = True,
+             api_key: str | None = None):
     """A policy with the batched protocol (`cloak_jax.sim.rollout`) for n <= batch environments of
     `emb`: the reference policies as independent copies (cheap), a trained run as one `Policy`
     (built once per embodiment, its batched calls padded to `batch` rows: one compile)."""
     from cloak_jax.sim.rollout import Batch
 
     key = emb.name
+    if run.startswith(("ws://", "wss://")):  # a server: one connection per environment (its own episode)
+        from cloak_jax.serving.client import RemotePolicy
+
+        pool = cache.setdefault(key, [])
+        while len(pool) < n:
+            pool.append(RemotePolicy(run, api_key=api_key))
+        return Batch(pool[:n])
     if run in REFERENCE:
         pool = cache.setdefault(key, [])
         while len(pool) < n:
@@ -189,7 +224,7 @@ def run_jobs(jobs: list[tuple[str, dict, bool]], spec: dict, out: Path, put) -> 
         name = group[0][0]
         emb = robots.load(name)
         policy = _batched(spec["run"], emb, spec["horizon"], len(group), spec["batch"], cache,
-                          spec.get("state_tokens", True))
+                          spec.get("state_tokens", True), spec.get("api_key"))
         envs = [SimEnv(emb, trial) for _, trial, _ in group]
         try:
             recs = run_batch(envs, policy, spec["horizon"], spec["max_steps"], keyframes=[f for *_, f in group])
@@ -257,29 +292,47 @@ def main(argv=None) -> None:
     a = parse(argv)
     out = Path(a.out)
     if a.combine:
-        records = []
+        records, seen = [], {}
+        if (out / RESULTS).is_file() or (out / MANIFEST).is_file():
+            raise SystemExit(f"--combine: {out} is an evaluation's own folder (it holds {RESULTS} / {MANIFEST}); "
+                             f"write the combined table to another --out")
+        if (out / "table.md").is_file() and not a.overwrite:
+            raise SystemExit(f"--combine: {out} already holds a table; pass --overwrite to replace it")
         for d in a.combine:
             rs = report.read_jsonl(Path(d) / RESULTS)
             if not rs:
                 raise SystemExit(f"--combine {d}: no {RESULTS} there")
+            for r in rs:
+                key = (r["embodiment"], r["method"], r["trial"])
+                if key in seen:
+                    raise SystemExit(f"--combine: trial {key[2]} of {key[1]} on {key[0]} is in both {seen[key]} and "
+                                     f"{d}; combine each evaluation once (or give one of them another --method)")
+                seen[key] = d
             records += rs
         out.mkdir(parents=True, exist_ok=True)
         write_summary(records, out)
         print(report.markdown(report.summarize(records)))
         return
     # ---- validate everything before writing anything
-    embs = a.embodiments or robots.names()
+    served = server_metadata(a) if a.server else None
+    embs = a.embodiments or ([served["target"]] if served else robots.names())
     try:
         for e in embs:
             robots.description_path(e)
         for t in a.tasks:
             check_task(t)
-    except ValueError as e:
+    except (ValueError, OSError) as e:
         raise SystemExit(str(e)) from None
-    check_run(a.run)
+    if served and embs != [served["target"]]:
+        raise SystemExit(f"--server {a.server} serves {served['target']}, so it runs on that robot only; drop "
+                         f"--embodiments {' '.join(embs)} (or start a server for each robot)")
+    if served:
+        a.run = a.server
+    else:
+        check_run(a.run)
     if a.no_state:
-        if a.run in REFERENCE:
-            raise SystemExit(f"--no-state is for a trained run, not {a.run!r}")
+        if a.run in REFERENCE or served:
+            raise SystemExit(f"--no-state is for a trained run, not {a.run!r} (a server sets it when it starts)")
         from cloak_jax.policy.runtime import check_state_tokens
         from cloak_jax.runs import read_run
 
@@ -290,20 +343,32 @@ def main(argv=None) -> None:
     if a.horizon < 1 or a.max_steps < 1 or a.batch < 1:
         raise SystemExit("--horizon, --max-steps and --batch must be >= 1")
     trials, trials_name = load_trials(a)
-    method = a.method or (a.run if a.run in REFERENCE else Path(a.run).resolve().name)
-    manifest = {"method": method, "run": a.run if a.run in REFERENCE else str(Path(a.run).resolve()),
+    if served:
+        method = a.method or f"server_{served.get('variant') or 'policy'}"
+        run_id = a.server
+    else:
+        method = a.method or (a.run if a.run in REFERENCE else Path(a.run).resolve().name)
+        run_id = a.run if a.run in REFERENCE else str(Path(a.run).resolve())
+    manifest = {"method": method, "run": run_id,
                 "trials": trials_name, "trial_version": trials_mod.VERSION, "trials_per_task": a.trials_per_task,
                 "horizon": a.horizon, "max_steps": a.max_steps}
     if a.no_state:  # (absent otherwise: earlier manifests still match on --resume)
         manifest["state_tokens"] = False
+    if served:  # what the server said it serves (no key)
+        manifest["server"] = {k: served.get(k) for k in ("target", "source", "variant", "action_horizon")}
     records = prepare_out(out, manifest, a)
-    if a.overwrite and out.exists():
-        for f in (RESULTS, MANIFEST, "table.md", "table.csv", "bars.png"):
-            (out / f).unlink(missing_ok=True)
-        shutil.rmtree(out / "filmstrips", ignore_errors=True)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
-    (out / RESULTS).write_text("".join(json.dumps(r) + "\n" for r in records))  # drops a torn last line
+
+    def start_out():
+        """--out is written when the first trial has finished (a policy that fails to load or run leaves
+        it as it was): the old results go (--overwrite), then the manifest and the records kept."""
+        if a.overwrite and out.exists():
+            for f in (RESULTS, MANIFEST, "table.md", "table.csv", "bars.png"):
+                (out / f).unlink(missing_ok=True)
+            shutil.rmtree(out / "filmstrips", ignore_errors=True)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
+        (out / RESULTS).write_text("".join(json.dumps(r) + "\n" for r in records))  # drops a torn last line
+
     done = {(r["embodiment"], r["trial"]) for r in records}
     first = {}
     for t in trials:
@@ -311,17 +376,24 @@ def main(argv=None) -> None:
     jobs = [(e, t, not a.no_filmstrips and t["id"] == first[t["task"]]) for e in embs for t in trials
             if (e, t["id"]) not in done]
     spec = {"run": a.run, "horizon": a.horizon, "max_steps": a.max_steps, "method": method, "batch": a.batch,
-            "state_tokens": not a.no_state}
+            "state_tokens": not a.no_state, "api_key": a.api_key}
     print(f"{method}: {len(jobs)} trials to run ({len(done)} done) on {', '.join(embs)}; results in {out}")
 
     from tqdm import tqdm
 
     bar = tqdm(total=len(jobs), desc=f"evaluate {method}")
     t0 = time.perf_counter()
-    with open(out / RESULTS, "a") as f:
+    if not jobs:
+        start_out()
+    f = None
+    try:
         def put(rec):
+            nonlocal f
             if "error" in rec:
                 raise RuntimeError("a worker failed:\n" + rec["error"])
+            if f is None:
+                start_out()
+                f = open(out / RESULTS, "a")
             f.write(json.dumps(rec) + "\n")
             f.flush()
             records.append(rec)
@@ -342,6 +414,9 @@ def main(argv=None) -> None:
                     res.get()
         else:
             run_jobs(jobs, spec, out, put)
+    finally:
+        if f is not None:
+            f.close()
     bar.close()
     write_summary(records, out)
     print(f"{len(jobs)} trials in {time.perf_counter() - t0:.0f} s")

@@ -98,6 +98,10 @@ def main(argv=None) -> None:
                     help="require the header Authorization: Api-Key KEY (default $CLOAK_SERVE_API_KEY)")
     ap.add_argument("--action-space", default="joint_position", choices=["joint_position", "joint_velocity"],
                     help="joint_position (the paper's) or joint_velocity (DROID's, for openpi's stock DROID client)")
+    ap.add_argument("--chunk-len", type=int, default=None,
+                    help="steps per reply: the model's first N, or its last target held for the extra steps "
+                         "(default: 10 with --action-space joint_velocity, the chunk openpi's stock DROID client "
+                         "asserts; the model's horizon otherwise)")
     ap.add_argument("--wrist-hw", type=int, nargs=2, metavar=("H", "W"),
                     help="the wrist camera's frame size (default: the description's native size)")
     ap.add_argument("--max-request-mb", type=float, default=None, help="refuse larger requests (default: no limit)")
@@ -119,6 +123,11 @@ def main(argv=None) -> None:
     for name in ("cloak_jax.serving", "serve_policy"):  # ours at INFO; the libraries' (orbax, absl) quieter
         logging.getLogger(name).setLevel(logging.INFO)
     log = logging.getLogger("serve_policy")
+    from cloak_jax.serving import non_loopback_warning
+
+    early = non_loopback_warning(args.host, args.api_key)
+    if early:  # now, not minutes later after loading and warm-up (the server repeats it when it binds)
+        log.warning(early)
 
     from cloak_jax import retarget, robots
     from cloak_jax.policy import Policy
@@ -130,12 +139,13 @@ def main(argv=None) -> None:
           "retarget_options": {"device": args.retarget_device, **({"chain": False} if args.no_chain else {}),
                                **({} if args.src2trg_iters is None else {"src2trg_iters": args.src2trg_iters})}}
     if args.mount_at_home:
-        from cloak_jax.train import run_config
+        from cloak_jax.runs import read_run  # the run's own record (deployment never imports training)
 
-        kw["T_src_trg"] = retarget.mount_at_home(robots.load(run_config(args.run).source_embodiment), target)
+        kw["T_src_trg"] = retarget.mount_at_home(robots.load(read_run(args.run).source_embodiment), target)
     t0 = time.perf_counter()
     policy = Policy.load(args.run, target, **kw)
-    spec = spec_from_policy(policy, action_space=args.action_space,
+    chunk_len = args.chunk_len if args.chunk_len is not None else (10 if args.action_space == "joint_velocity" else None)
+    spec = spec_from_policy(policy, action_space=args.action_space, chunk_len=chunk_len,
                             wrist_hw=None if args.wrist_hw is None else tuple(args.wrist_hw))
     log.info("loaded %s on %s in %.1f s", args.run, target.name, time.perf_counter() - t0)
     if not args.no_warmup:

@@ -314,6 +314,19 @@ class Policy:
         trg2src from) and restart the sampling key (`seed`, default the constructor's)."""
         self._episode = self._episode_start(q_src, seed)
 
+    @property
+    def episode(self) -> _Episode:
+        """The state `infer` carries from call to call (sampling key, call count, warm start), as an
+        opaque handle: a server with several clients keeps one per client and puts it back before
+        that client's next call (`policy.episode = handle`), so each gets the outputs it would get alone."""
+        return self._episode
+
+    @episode.setter
+    def episode(self, handle: _Episode) -> None:
+        if not isinstance(handle, _Episode):
+            raise TypeError(f"Policy.episode takes a handle read from Policy.episode, got {type(handle).__name__}")
+        self._episode = handle
+
     def reset_batch(self, n: int, seeds: list[int] | None = None) -> None:
         """Start n episodes of `infer_batch` (module docstring), each as `reset(seed=seeds[i])` starts
         one (seeds: default the constructor's seed for every episode, so episode i samples the noise

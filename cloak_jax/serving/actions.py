@@ -1,6 +1,10 @@
 """`Policy.infer` outputs -> the reply a client executes, in either action space; the metadata.
 
-Reply keys (numpy arrays; H = the action horizon, na = the target's arm joints, nq its qpos):
+Reply keys (numpy arrays; H = the reply's chunk length, na = the target's arm joints, nq its qpos).
+H is the model's action horizon unless `ServingSpec.chunk_len` sets it: a shorter chunk is the
+model's first H steps, a longer one holds the model's last target for the extra steps (so their
+joint velocities are 0). openpi's stock DROID client asserts a [10, 8] chunk (examples/droid/main.py
+at openpi 326195c), so `serve_policy.py --action-space joint_velocity` sends 10 steps by default.
 
     actions          float64 [H, na + 1]  per `ServingSpec.action_space`:
                        joint_position  the target's arm joint targets (rad) + its gripper g
@@ -36,14 +40,20 @@ from cloak_jax.serving.observation import ServingSpec
 RESET = "reset"  # a request {"reset": True[, "seed": int]} starts a new episode (server docstring)
 
 
+def fit_chunk(x: np.ndarray, n: int) -> np.ndarray:
+    """x [H, ...] -> [n, ...]: its first n steps, or x with its last step repeated to n."""
+    return x[:n] if len(x) >= n else np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)])
+
+
 def reply(out: Any, spec: ServingSpec, arm_now: np.ndarray) -> dict:
     """The reply for one `PolicyOutput` (module docstring); arm_now: the arm joints received [na]."""
-    arm = np.asarray(out.arm, np.float64)
-    g = np.asarray(out.gripper, np.float64)
+    n = spec.reply_len
+    arm = fit_chunk(np.asarray(out.arm, np.float64), n)
+    g = fit_chunk(np.asarray(out.gripper, np.float64), n)
     H, na = arm.shape
     assert g.shape == (H,) and arm_now.shape == (na,), (arm.shape, g.shape, arm_now.shape)
-    r = {"qpos_actions": np.asarray(out.actions, np.float64), "state_tip_err": float(out.state_tip_err),
-         "chunk_tip_err": np.asarray(out.chunk_tip_err, np.float64)}
+    r = {"qpos_actions": fit_chunk(np.asarray(out.actions, np.float64), n), "state_tip_err": float(out.state_tip_err),
+         "chunk_tip_err": fit_chunk(np.asarray(out.chunk_tip_err, np.float64), n)}
     if spec.action_space == "joint_velocity":
         v = np.diff(np.concatenate([arm_now[None], arm]), axis=0) / spec.max_joint_delta
         r["actions"] = np.concatenate([v, g[:, None]], axis=1)
@@ -61,7 +71,8 @@ def metadata(spec: ServingSpec) -> dict:
     first = "velocity" if spec.action_space == "joint_velocity" else "position"
     return {
         "server": "cloak-jax", "protocol": "openpi-websocket", "target": t.name, "source": spec.source,
-        "variant": spec.variant, "action_space": spec.action_space, "action_horizon": int(spec.action_horizon),
+        "variant": spec.variant, "action_space": spec.action_space, "action_horizon": spec.reply_len,
+        "model_action_horizon": int(spec.action_horizon),
         "action_layout": [f"{j}/{first}" for j in t.arm_joints] + ["gripper/position (0 = open)"],
         "qpos_layout": qpos_names(t), "control_hz": float(spec.control_hz),
         "max_joint_delta": float(spec.max_joint_delta), "image_size": [S, S],
@@ -84,4 +95,4 @@ def qpos_names(t) -> list[str]:
     return names
 
 
-__all__ = ["RESET", "metadata", "qpos_names", "reply"]
+__all__ = ["RESET", "fit_chunk", "metadata", "qpos_names", "reply"]

@@ -9,10 +9,15 @@
 
 It adds to openpi's client: `reset()` (the server's `{"reset": True}` request), a timeout, the
 server's error text as `ServerError`, and `records(dir)` to read back a `--record` directory.
+
+`RemotePolicy(uri)` puts a server behind the `Policy` interface the simulator's episode loop uses
+(`reset()`, `infer(obs).actions` [H, nq]): `experiments/evaluate.py --server ws://...` runs the
+closed-loop table through the wire, one connection (one episode) per environment.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Iterator
 
@@ -84,6 +89,38 @@ class PolicyClient:
         self.close()
 
 
+@dataclasses.dataclass(frozen=True)
+class RemoteOutput:
+    actions: np.ndarray  # [H, nq] the target's qpos targets (the reply's qpos_actions)
+    reply: dict  # the whole reply (actions in the server's action space, tip residuals, timing)
+
+
+class RemotePolicy:
+    """A policy server behind the `Policy` interface of the simulator's episode loop: `reset()` starts
+    a new episode on this connection, `infer(obs)` sends obs ("wrist", "exterior" uint8 frames,
+    "qpos" [nq] the target's full qpos, "prompt") as the request keys (the full qpos in
+    `observation/qpos`) and returns the reply's `qpos_actions` as `actions`."""
+
+    needs_images = True
+
+    def __init__(self, uri: str, *, api_key: str | None = None, timeout: float | None = 600.0):
+        self.client = PolicyClient(uri, api_key=api_key, timeout=timeout)
+        self.metadata = self.client.metadata
+        self.target = self.metadata.get("target")
+
+    def reset(self) -> None:
+        self.client.reset()
+
+    def infer(self, obs: dict) -> RemoteOutput:
+        msg = {ob.WRIST: np.asarray(obs["wrist"]), ob.EXTERIOR: np.asarray(obs["exterior"]),
+               ob.QPOS: np.asarray(obs["qpos"], np.float64), ob.PROMPT: obs["prompt"]}
+        r = self.client.infer(msg)
+        return RemoteOutput(np.asarray(r["qpos_actions"], np.float64), r)
+
+    def close(self) -> None:
+        self.client.close()
+
+
 def records(record_dir: str | Path) -> Iterator[tuple[str, int, dict, dict | str]]:
     """(connection, index, request, reply or error text) of a server's `record_dir`, in order."""
     for d in sorted(Path(record_dir).glob("conn*")):
@@ -94,4 +131,4 @@ def records(record_dir: str | Path) -> Iterator[tuple[str, int, dict, dict | str
             yield d.name, int(stem), wire.unpackb(req.read_bytes()), out
 
 
-__all__ = ["PolicyClient", "ServerError", "droid_observation", "records"]
+__all__ = ["PolicyClient", "RemoteOutput", "RemotePolicy", "ServerError", "droid_observation", "records"]

@@ -61,13 +61,14 @@ class ServingSpec:
 
     target: Embodiment  # the robot the policy runs on
     image_size: int  # S: the model's square image side (224)
-    action_horizon: int  # H: actions per chunk
+    action_horizon: int  # H: actions per chunk the model samples
     wrist_native_hw: tuple[int, int]  # (h, w) the wrist camera's frame, which a 224-form frame was letterboxed from
     action_space: str = "joint_position"  # or "joint_velocity" (DROID's; cloak_jax.serving.actions)
     control_hz: float = 15.0  # the robot's control rate (DROID: 15 Hz); the velocity conversion's step
     max_joint_delta: float = 0.2  # rad per control step that DROID's joint velocity 1.0 stands for
     source: str = ""  # the embodiment the run trained on (metadata only)
     variant: str = ""  # the run's variant: cloak | noaug | overlap | nomask (metadata only)
+    chunk_len: int | None = None  # steps per reply (None: H); fewer: the first ones, more: the last target held
 
     def __post_init__(self):
         h, w = (int(x) for x in self.wrist_native_hw)
@@ -77,7 +78,16 @@ class ServingSpec:
                              "the policy needs wide wrist frames (w >= h), e.g. DROID's 180 x 320")
         if self.action_space not in ("joint_position", "joint_velocity"):
             raise ValueError(f"action_space {self.action_space!r}: use 'joint_position' or 'joint_velocity'")
+        if self.chunk_len is not None and (isinstance(self.chunk_len, bool) or int(self.chunk_len) != self.chunk_len
+                                           or self.chunk_len < 1):
+            raise ValueError(f"chunk_len {self.chunk_len!r}: give a positive int (steps per reply), or None for the "
+                             f"model's horizon ({self.action_horizon})")
         object.__setattr__(self, "wrist_native_hw", (h, w))
+
+    @property
+    def reply_len(self) -> int:
+        """Steps in each reply's chunk: `chunk_len`, or the model's horizon."""
+        return int(self.action_horizon if self.chunk_len is None else self.chunk_len)
 
     @property
     def band(self) -> tuple[int, int]:
@@ -87,15 +97,17 @@ class ServingSpec:
 
 
 def spec_from_policy(policy: Any, *, action_space: str = "joint_position",
-                     wrist_hw: tuple[int, int] | None = None, control_hz: float = 15.0) -> ServingSpec:
+                     wrist_hw: tuple[int, int] | None = None, control_hz: float = 15.0,
+                     chunk_len: int | None = None) -> ServingSpec:
     """The ServingSpec of a `cloak_jax.policy.Policy`. wrist_hw: the wrist camera's frame size
-    (None: its description's `native_size`; the intrinsics are rescaled to any size)."""
+    (None: its description's `native_size`; the intrinsics are rescaled to any size). chunk_len:
+    steps per reply (None: the model's horizon; openpi's stock DROID client asserts 10)."""
     target = policy.target
     return ServingSpec(target=target, image_size=int(policy.size),
                        action_horizon=int(policy.model_config.action_horizon),
                        wrist_native_hw=tuple(target.wrist_camera.native_size if wrist_hw is None else wrist_hw),
                        action_space=action_space, control_hz=control_hz, source=policy.source.name,
-                       variant=str(policy.variant))
+                       variant=str(policy.variant), chunk_len=chunk_len)
 
 
 @functools.lru_cache(maxsize=8)

@@ -1,6 +1,8 @@
 """A websocket policy server speaking openpi's protocol: a deployed Cloak policy for robots far away.
 
-openpi's `WebsocketClientPolicy` (PyPI `openpi-client`) drives it unchanged:
+openpi's `WebsocketClientPolicy` (PyPI `openpi-client` 0.1.2) drives it unchanged. The protocol
+follows openpi's `websocket_policy_server.py`, `msgpack_numpy.py`, `websocket_client_policy.py` and
+`examples/droid/main.py` as of openpi commit 326195c (read, not copied):
 
   1. connect to ws://host:port (no compression; with `--api-key`, the header
      `Authorization: Api-Key <key>`, else the connection is closed at once with code 1008 and a
@@ -27,9 +29,9 @@ and its noise key restarted); so does the request `{"reset": True}` (optionally 
 answered with `{"reset": True}`. Several connections may be open: their requests wait in one
 queue (first come, first served) and the model runs one at a time on one worker thread, off the
 event loop. Each connection keeps its own episode: when the model switches to another
-connection's request, the policy is re-seated with that connection's last source qpos
-(`reset(q_src=...)`, which also restarts the noise key). One connection alone gets exactly the
-outputs of `Policy.infer` called in sequence after `reset()`.
+connection's request, the policy gets that connection's episode back (`Policy.episode`: its noise
+key and call count, and its trg2src warm start). So each connection gets exactly the outputs of
+`Policy.infer` called in sequence after `reset()`, interleaved with others or alone.
 
 `record_dir`: every request and reply (msgpack bytes, as sent) is saved as
 `<dir>/conn<NNNN>/<NNNNNN>.{request,response}.msgpack` (an error as `.error.txt`), for replay with
@@ -94,7 +96,7 @@ class _Connection:
 
     id: int
     ws: Any
-    q_src: np.ndarray | None = None  # the source qpos its last request left (the next warm start)
+    episode: Any = None  # its `Policy.episode` handle (None: not started; the next request resets)
     seed: int | None = None  # noise seed of its episode (None: the policy's)
     n: int = 0  # requests answered
     prev_total_ms: float | None = None
@@ -123,6 +125,9 @@ class PolicyServer:
         self._api_key = api_key or None
         self.max_request_bytes = max_request_bytes
         self.record_dir = None if record_dir is None else Path(record_dir)
+        if self.record_dir is not None and any(self.record_dir.glob("conn*")):
+            raise ValueError(f"record_dir {self.record_dir} already holds a recording (conn* folders): a new one "
+                             f"would overwrite it; give another --record DIR or empty it")
         self.metadata = actions.metadata(spec)
         self._metadata_bytes = wire.packb(self.metadata)
         self.stats = {"connections": 0, "requests": 0, "errors": 0, "dropped": 0}  # counters (read any time)
@@ -276,19 +281,21 @@ class PolicyServer:
                 seed = msg.get("seed")
                 if seed is not None and not isinstance(seed, int):
                     raise ObservationError(f"reset seed must be an int, got {type(seed).__name__}")
-                conn.q_src, conn.seed = None, seed
+                conn.episode, conn.seed = None, seed
                 if self._owner is conn:
                     self._owner = None  # the next request resets the policy
                 reply = {actions.RESET: True}
             else:
                 obs, info = policy_observation(msg, self.spec)
-                if self._owner is not conn:
-                    self.policy.reset(q_src=conn.q_src, seed=conn.seed)
-                    self._owner = conn
+                if conn.episode is None:  # a new episode
+                    self.policy.reset(seed=conn.seed)
+                    conn.episode, self._owner = self.policy.episode, conn
+                elif self._owner is not conn:  # another connection ran last: this one's episode back
+                    self.policy.episode, self._owner = conn.episode, conn
                 t_adapt = time.perf_counter()
                 out = self.policy.infer(obs)
                 t_inf = time.perf_counter()
-                conn.q_src = np.asarray(out.q_src)
+                conn.episode = self.policy.episode  # (infer advances it in place; kept explicit)
                 reply = actions.reply(out, self.spec, info["arm"])
                 t_end = time.perf_counter()
                 timing = {"infer_ms": 1e3 * (t_end - t_start), "decode_ms": 1e3 * (t_dec - t_start),
@@ -309,7 +316,7 @@ class PolicyServer:
             self._count("errors")
             text = traceback.format_exc()
             logger.error("connection %d: %s", conn.id, text)
-            self._owner = None  # the policy may be mid-step: the next request starts from a reset
+            self._owner = None  # the next request puts its connection's episode back (infer updates it only at the end)
             self._record(conn, message, None, text)
             return _Failure(text, CloseCode.INTERNAL_ERROR, INTERNAL_ERROR_REASON)
         self._record(conn, message, data, None)

@@ -49,6 +49,51 @@ def name_code(trial: dict, colors: list[str], kinds: list[str], tasks: list[str]
     return v
 
 
+def object_codes(trial: dict, colors: list[str], kinds: list[str], tasks: list[str], m: int) -> np.ndarray:
+    """[m, code] the name code of each of the scene's objects (row 0 the prompt's: the towel for fold), zero-padded."""
+    out = np.zeros((m, len(tasks) + len(colors) + len(kinds)), np.float32)
+    rows = [name_code(trial, colors, kinds, tasks)]
+    for o in trial["objects"][1:] if trial["task"] != "fold" else trial["objects"]:
+        rows.append(name_code({"task": trial["task"], "objects": [o]}, colors, kinds, tasks))
+    out[: min(m, len(rows))] = np.stack(rows)[:m]
+    return out
+
+
+def object_points(trial: dict, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """([m, 3] world centres in object_codes' order, [m] present): the prompt's object (the towel for fold), then
+    the others."""
+    first = trial["towel"] if trial["task"] == "fold" else trial["objects"][0]
+    rest = trial["objects"] if trial["task"] == "fold" else trial["objects"][1:]
+    from cloak_jax.scene import TABLE_Z
+
+    top = list(first["pos"][:3]) if len(first["pos"]) >= 3 else list(first["pos"][:2]) + [TABLE_Z]  # the towel: on the table
+    pts = [top] + [list(o["pos"][:3]) for o in rest]
+    xyz, ok = np.zeros((m, 3)), np.zeros(m, bool)
+    n = min(m, len(pts))
+    xyz[:n], ok[:n] = np.asarray(pts[:n], np.float64), True
+    return xyz, ok
+
+
+def camera_for(trial: dict, camera: str, wrist: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(T_world_cam, K letterboxed to 224 x 224) of a render_scenes.py first frame (home pose, nominal wrist camera)."""
+    from cloak_jax import scene
+    from cloak_jax.letterbox import letterbox_intrinsics
+
+    T, K = wrist if camera == "wrist" else scene.exterior_camera(np.random.default_rng([trial["scene_seed"], 1]))
+    return T, np.asarray(letterbox_intrinsics(K, scene.HEIGHT, scene.WIDTH, 224, 224))
+
+
+def patch_of(xyz: np.ndarray, T: np.ndarray, K: np.ndarray, grid: int, patch: int) -> np.ndarray:
+    """[m] row-major patch index of each point's pixel in the 224 frame; -1 behind the camera or off the frame."""
+    pc = (np.linalg.inv(T) @ np.c_[xyz, np.ones(len(xyz))].T)[:3].T
+    uvw = pc @ K.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+    c, r = np.floor((u + 0.5) / patch), np.floor((v + 0.5) / patch)
+    ok = (pc[:, 2] > 1e-3) & (c >= 0) & (c < grid) & (r >= 0) & (r < grid)
+    return np.where(ok, r * grid + c, -1).astype(np.int32)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None, help="a make_dataset.py --sim dataset: its training episodes' first "
@@ -74,6 +119,11 @@ def main(argv=None) -> int:
     ap.add_argument("--encoder", default="vit", choices=["vit", "cnn"],
                     help="vit: the policy's kind (patch 14, attention); cnn: the inductive-bias control, four "
                     "3x3 stride-2 convolutions to a 14 x 14 grid of --width features (the ViT's: 16 x 16) (no attention)")
+    ap.add_argument("--aux", default="none", choices=["none", "attend"],
+                    help="attend: also supervise the name query's attention with where each of the scene's objects "
+                    "is (cross-entropy over patches against the patch its centre projects to, every object with its "
+                    "own name code): dense, privileged labels from the simulator. Rendered scenes only (--train-scenes)")
+    ap.add_argument("--aux-weight", type=float, default=1.0)
     ap.add_argument("--blank", action="store_true", help="control: every image one constant frame")
     ap.add_argument("--out", default=None, help="write the result as JSON here")
     a = ap.parse_args(argv)
@@ -113,8 +163,8 @@ def main(argv=None) -> int:
         tr_trials, tr_img = tr_trials[: a.train_limit], tr_img[: a.train_limit * ftr]
     if a.blank:  # one place for both sources (dataset frames and rendered scenes)
         tr_img, te_img = np.full_like(tr_img, 128), np.full_like(te_img, 128)
-    colors = sorted({o["color"] for t in tr_trials + te_trials for o in t["objects"][:1]})
-    kinds = sorted({o["kind"] for t in tr_trials + te_trials for o in t["objects"][:1]})
+    colors = sorted({o["color"] for t in tr_trials + te_trials for o in t["objects"]})
+    kinds = sorted({o["kind"] for t in tr_trials + te_trials for o in t["objects"]})
     rep = lambda v, f: np.repeat(np.asarray(v), f, axis=0)  # noqa: E731  frames 0..F-1 of each episode
     ytr, yte = rep([target_xy(t) for t in tr_trials], ftr), rep([target_xy(t) for t in te_trials], fte)
     ctr = rep([name_code(t, colors, kinds, list(TASKS)) for t in tr_trials], ftr)
@@ -122,6 +172,34 @@ def main(argv=None) -> int:
     ktr = rep([TASKS.index(t["task"]) for t in tr_trials], ftr)
     kte = rep([TASKS.index(t["task"]) for t in te_trials], fte)
     mu, sd = ytr.mean(0), ytr.std(0)
+
+    # where each object is, as a patch of the 224 frame (the attention's supervision and the hit-rate metric)
+    if a.aux != "none" and not a.train_scenes:
+        raise SystemExit("--aux needs rendered scenes (--train-scenes / --held-out-scenes): a dataset's frames have "
+                         "perturbed wrist cameras and a moving arm, so their projections are not known here")
+    m_obj = 6
+    grid_p, patch_px = 224 // 14, 14
+    if a.train_scenes:
+        from cloak_jax import robots
+        from cloak_jax.sim.env import SimEnv
+
+        env = SimEnv(robots.load(robots.SOURCE), tr_trials[0], render=False)  # home pose, nominal wrist camera
+        wrist = (env.T_world_ee() @ env.T_ee_cam, env.K_wrist)
+        env.close()
+
+        def aux_targets(trials):
+            codes = np.stack([object_codes(t, colors, kinds, list(TASKS), m_obj) for t in trials])
+            where = []
+            for t in trials:
+                xyz, ok = object_points(t, m_obj)
+                idx = patch_of(xyz, *camera_for(t, a.camera, wrist), grid_p, patch_px)
+                where.append(np.where(ok, idx, -1))
+            return codes, np.stack(where).astype(np.int32)
+
+        otr_code, otr_patch = aux_targets(tr_trials)
+        ote_code, ote_patch = aux_targets(te_trials)
+        print(f"objects in frame: train {np.mean(otr_patch[:, 0] >= 0):.3f} of targets, "
+              f"{np.mean(otr_patch >= 0):.3f} of slots")
 
     # the floor: each task's mean target position (what a model that ignores the image can do)
     base = np.stack([ytr[ktr == k].mean(0) for k in kte])
@@ -142,16 +220,20 @@ def main(argv=None) -> int:
             self.head = nnx.Sequential(nnx.Linear(2 * a.width, a.width, rngs=rngs), nnx.gelu,
                                        nnx.Linear(a.width, 2, rngs=rngs))
 
-        def __call__(self, img, code):
+        def tokens(self, img):
             if a.encoder == "vit":
-                tok = self.vit(img, None)  # [b, p, w]
-            else:
-                x = img
-                for c in self.convs:
-                    x = nnx.gelu(c(x))
-                tok = x.reshape(x.shape[0], -1, x.shape[-1]) + self.pos[...]
-            q = self.query(code)  # which object to look for
-            att = jax.nn.softmax(jnp.einsum("bpw,bw->bp", tok, q) / np.sqrt(a.width), -1)
+                return self.vit(img, None)  # [b, p, w]
+            x = img
+            for c in self.convs:
+                x = nnx.gelu(c(x))
+            return x.reshape(x.shape[0], -1, x.shape[-1]) + self.pos[...]
+
+        def logits(self, tok, code):  # [b, ..., p]: where the query of each name code looks
+            return jnp.einsum("bpw,b...w->b...p", tok, self.query(code)) / np.sqrt(a.width)
+
+        def __call__(self, img, code, tok=None):
+            tok = self.tokens(img) if tok is None else tok
+            att = jax.nn.softmax(self.logits(tok, code), -1)  # which object to look for
             if a.readout == "softargmax":  # the expected (row, col) in [-1, 1], padded to the pooled width
                 g = self.grid
                 rc = np.stack(np.meshgrid(np.arange(g), np.arange(g), indexing="ij"), -1).reshape(-1, 2) / (g - 1) * 2 - 1
@@ -166,12 +248,33 @@ def main(argv=None) -> int:
     to_in = lambda im: jnp.asarray(im, jnp.float32) / 127.5 - 1.0  # noqa: E731
 
     @nnx.jit
-    def step(model, opt, img, code, y):
+    def step(model, opt, img, code, y, ocode, opatch):
         def loss_fn(m):
-            return jnp.mean((m(img, code) - y) ** 2)
+            tok = m.tokens(img)
+            loss = jnp.mean((m(img, code, tok) - y) ** 2)
+            if a.aux == "attend":  # cross-entropy of each present object's attention against its patch
+                lp = jax.nn.log_softmax(m.logits(tok, ocode), -1)  # [b, m, p]
+                ok = opatch >= 0
+                ce = -jnp.take_along_axis(lp, jnp.maximum(opatch, 0)[..., None], -1)[..., 0]
+                loss = loss + a.aux_weight * jnp.sum(jnp.where(ok, ce, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+            return loss
         loss, g = nnx.value_and_grad(loss_fn)(model)
         opt.update(model, g)
         return loss
+
+    @nnx.jit
+    def look(model, img, code):  # the target query's most attended patch
+        return jnp.argmax(model.logits(model.tokens(img), code), -1)
+
+    def near_rate(got, patch):  # share of scenes whose chosen patch is the target's or one of its 8 neighbours
+        ok = patch >= 0
+        near = (np.abs(got // grid_p - patch // grid_p) <= 1) & (np.abs(got % grid_p - patch % grid_p) <= 1)
+        return float(np.mean(near[ok]))
+
+    def hit_rate(img, code, patch):  # the target query's most attended patch
+        got = np.concatenate([np.asarray(look(model, to_in(img[i:i + 64]), jnp.asarray(code[i:i + 64])))
+                              for i in range(0, len(img), 64)])
+        return near_rate(got, patch)
 
     @nnx.jit
     def predict(model, img, code):
@@ -186,15 +289,28 @@ def main(argv=None) -> int:
     t0, hist = time.perf_counter(), []
     for s in tqdm(range(1, a.steps + 1), desc="probe"):
         i = rs.integers(0, len(tr_img), a.batch_size)
-        loss = step(model, opt, to_in(tr_img[i]), jnp.asarray(ctr[i]), jnp.asarray((ytr[i] - mu) / sd))
+        aux = ((jnp.asarray(otr_code[i // ftr]), jnp.asarray(otr_patch[i // ftr])) if a.train_scenes else
+               (jnp.zeros((len(i), 1, ctr.shape[1])), -jnp.ones((len(i), 1), jnp.int32)))
+        loss = step(model, opt, to_in(tr_img[i]), jnp.asarray(ctr[i]), jnp.asarray((ytr[i] - mu) / sd), *aux)
         if s % max(a.steps // 5, 1) == 0 or s == a.steps:
             hist.append({"step": s, "loss": float(loss), "held_out_rmse_m": rmse(evaluate(te_img, cte), yte)})
+            if a.train_scenes:
+                hist[-1]["held_out_hit_rate"] = hit_rate(te_img, cte, ote_patch[:, 0])
             tqdm.write(json.dumps(hist[-1]))
     sub = rs.choice(len(tr_img), min(256, len(tr_img)), replace=False)
     res = {"args": {k: v for k, v in vars(a).items() if k != "out"}, "train_samples": len(tr_img),
            "held_out_samples": len(te_img), "held_out_task_mean_rmse_m": rmse(base, yte),
            "held_out_rmse_m": hist[-1]["held_out_rmse_m"], "train_rmse_m": rmse(evaluate(tr_img[sub], ctr[sub]), ytr[sub]),
            "wall_s": round(time.perf_counter() - t0, 1), "history": hist}
+    if a.train_scenes:  # the target query's attention: on the target's patch (or a neighbour) in how many scenes
+        def best_patch(k):  # the floor: per task, the patch whose neighbourhood holds most training targets
+            tp = otr_patch[ktr[::ftr] == k, 0]
+            tp = tp[tp >= 0]
+            return max(range(grid_p * grid_p), key=lambda q: near_rate(np.full(len(tp), q), tp)) if len(tp) else 0
+        guess = {k: best_patch(k) for k in set(kte[::fte].tolist())}
+        res["held_out_hit_floor"] = near_rate(np.array([guess[k] for k in kte[::fte]]), ote_patch[:, 0])
+        res["held_out_hit_rate"] = hist[-1]["held_out_hit_rate"]
+        res["train_hit_rate"] = hit_rate(tr_img[sub], ctr[sub], otr_patch[sub, 0])
     print(json.dumps({k: v for k, v in res.items() if k != "history"}, indent=1))
     if a.out:
         Path(a.out).write_text(json.dumps(res, indent=1) + "\n")

@@ -5,7 +5,6 @@ and the 4 x 250 load. The real `Policy` end to end: test_real_policy.py."""
 
 from __future__ import annotations
 
-import resource
 import subprocess
 import sys
 import threading
@@ -16,7 +15,7 @@ import numpy as np
 import pytest
 import websockets
 import websockets.sync.client
-from conftest import openpi_client, request
+from conftest import check_load, healthz, openpi_client, request, run_load
 
 from cloak_jax.serving import non_loopback_warning, packb, unpackb
 from cloak_jax.serving import observation as ob
@@ -26,11 +25,7 @@ from cloak_jax.serving.server import AUTH_REASON
 wcp = openpi_client()
 
 
-def _healthz(port: int) -> tuple[int, float]:
-    t0 = time.perf_counter()
-    with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=10) as r:
-        assert r.read() == b"OK\n"
-        return r.status, time.perf_counter() - t0
+_healthz = healthz  # (the name the tests below use)
 
 
 def _expected(umi, req):
@@ -194,13 +189,12 @@ def test_each_connection_is_an_episode_reset_also_on_request(stub_server, umi):
     a.reset(seed=5)
     a.infer(request(rs, umi))
     assert len(policy.resets) == 2 and policy.resets[1][0] is None and policy.resets[1][1] == 5
-    last_a = policy.calls[-1]["qpos"]
     b = wcp.WebsocketClientPolicy("127.0.0.1", server.port)
     b.infer(request(rs, umi))
     assert len(policy.resets) == 3 and policy.resets[2] == (None, None)  # a new connection: a new episode
-    a.infer(request(rs, umi))  # back to a: its own episode, warm-started where it left off
-    np.testing.assert_array_equal(policy.resets[3][0], last_a)
-    assert policy.resets[3][1] == 5 and ra["actions"].shape == (4, 8)
+    a.infer(request(rs, umi))  # back to a: its own episode, where it left off (no reset)
+    assert len(policy.resets) == 3 and policy.restores == [{"seed": 5, "calls": 2}]
+    assert policy.episode == {"seed": 5, "calls": 2} and ra["actions"].shape == (4, 8)
 
 
 def test_record_dir_keeps_every_request_and_reply(stub_server, umi, tmp_path):
@@ -217,61 +211,25 @@ def test_record_dir_keeps_every_request_and_reply(stub_server, umi, tmp_path):
         np.testing.assert_array_equal(req[ob.WRIST], r0[ob.WRIST])
         np.testing.assert_array_equal(rep["actions"], p0["actions"])
     assert isinstance(got[2][3], str) and "prompt" in got[2][3]
+    with pytest.raises(ValueError, match="already holds a recording"):  # a second server would overwrite it
+        stub_server(record_dir=tmp_path)
 
 
 def test_load_4_clients_x_250_requests_none_lost_or_reordered_health_answered_memory_flat(stub_server, umi):
     server, policy = stub_server()
-    n_clients, n_req, warm = 4, 250, 25
+    n_clients, n_req = 4, 250
     home = umi.arm_home()
-    errors, peaks, health = [], {}, []
-    barrier = threading.Barrier(n_clients + 1)
+    bases = [request(np.random.default_rng(100 + c), umi) for c in range(n_clients)]
 
-    def run(c: int):
-        try:
-            rs = np.random.default_rng(100 + c)
-            client = wcp.WebsocketClientPolicy("127.0.0.1", server.port)
-            base = request(rs, umi)
-            for i in range(n_req):
-                if i == warm:
-                    barrier.wait(30)
-                arm = home + np.r_[0.01 * c, 1e-3 * i, np.zeros(5)]  # which client, which request
-                rep = client.infer(dict(base, **{ob.JOINTS: arm}))
-                want = np.asarray(umi.qpos(arm, float(base[ob.GRIPPER][0])))[:7] + 1e-3
-                if not np.allclose(rep["actions"][0, :7], want, atol=1e-6):
-                    errors.append(f"client {c} request {i}: got the reply of another request")
-        except Exception as e:  # noqa: BLE001
-            errors.append(f"client {c}: {e!r}")
-            barrier.abort()
+    def make(c, i):
+        return dict(bases[c], **{ob.JOINTS: home + np.r_[0.01 * c, 1e-3 * i, np.zeros(5)]})  # which client, which request
 
-    def poll(stop):
-        while not stop.is_set():
-            status, _ = _healthz(server.port)
-            health.append((status, server.stats["requests"]))  # how far the load was when it answered
-            time.sleep(0.02)
+    def check(c, i, req, rep):
+        want = np.asarray(umi.qpos(req[ob.JOINTS], float(req[ob.GRIPPER][0])))[:7] + 1e-3
+        return None if np.allclose(rep["actions"][0, :7], want, atol=1e-6) else "got the reply of another request"
 
-    threads = [threading.Thread(target=run, args=(c,)) for c in range(n_clients)]
-    stop = threading.Event()
-    poller = threading.Thread(target=poll, args=(stop,))
-    for t in threads:
-        t.start()
-    poller.start()
-    barrier.wait(120)  # every client past its warm-up: the peak memory from here on must stay put
-    peaks["warm"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    for t in threads:
-        t.join()
-    stop.set()
-    poller.join()
-    peaks["end"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    assert not errors, errors[:5]
-    assert policy.n_calls == n_clients * n_req and server.stats["requests"] == n_clients * n_req
-    assert server.stats["errors"] == 0 and server.stats["dropped"] == 0
-    assert health and all(s == 200 for s, _ in health)
-    # answered *during* the load, not queued behind it: health replies land at many different points
-    # of the run (no wall-clock bound: a loaded 2-core CI box can stall any one reply for seconds)
-    during = {n for _, n in health if 0 < n < n_clients * n_req}
-    assert len(during) >= 5, f"health was answered at only {sorted(during)} of {n_clients * n_req} requests"
-    growth_mb = (peaks["end"] - peaks["warm"]) / 1024  # ru_maxrss is in kB on Linux
-    assert growth_mb < 40, f"peak memory grew {growth_mb:.1f} MB over {n_clients * (n_req - warm)} requests"
+    check_load(server, run_load(server, n_clients, n_req, 25, make, check), n_clients * n_req)
+    assert policy.n_calls == n_clients * n_req
 
 
 def test_the_serving_package_never_imports_training_code():
@@ -290,3 +248,28 @@ def test_our_client_speaks_the_same_protocol(stub_server, umi):
         with pytest.raises(ServerError, match="lacks"):
             client.infer({"prompt": "x"})
     assert unpackb(packb({"a": np.arange(3)}))["a"].tolist() == [0, 1, 2]
+
+
+def test_evaluate_server_runs_the_simulator_through_the_wire(stub_server, tmp_path):
+    """experiments/evaluate.py --server: the trials on the robot the server serves (one connection per
+    environment), recorded like any run; another robot is refused before anything is written."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("evaluate", Path(__file__).parents[2] / "experiments" / "evaluate.py")
+    evaluate = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(evaluate)
+    server, policy = stub_server()
+    url = f"ws://127.0.0.1:{server.port}"
+    out = tmp_path / "eval"
+    with pytest.raises(SystemExit, match="serves franka_umi"):
+        evaluate.main(["--server", url, "--embodiments", "franka_robotiq", "--out", str(out)])
+    assert not out.exists()
+    evaluate.main(["--server", url, "--tasks", "move", "--first", "1", "--max-steps", "12", "--batch", "2",
+                   "--no-filmstrips", "--out", str(out)])
+    rec = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    assert [(r["embodiment"], r["method"], r["steps"]) for r in rec] == [("franka_umi", "server_cloak", 12)]
+    assert json.loads((out / "manifest.json").read_text())["server"]["target"] == "franka_umi"
+    assert policy.n_calls == 3 and len(policy.resets) == 1  # 12 steps / 4 per chunk; one episode
+    assert "wrist" in policy.calls[-1] and policy.calls[-1]["qpos"].shape == (policy.target.nq,)

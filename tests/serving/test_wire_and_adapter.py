@@ -9,6 +9,7 @@ from conftest import HW, openpi_client
 
 from cloak_jax.letterbox import letterbox_geometry
 from cloak_jax.serving import ObservationError, ServingSpec, WireError, packb, policy_observation, reply, unpackb
+from cloak_jax.serving.actions import metadata
 from cloak_jax.serving import observation as ob
 from cloak_jax.serving.client import droid_observation
 
@@ -120,3 +121,30 @@ def test_joint_velocity_actions_integrate_back_to_the_position_targets(spec, umi
     np.testing.assert_allclose(arm_now + np.cumsum(vel["actions"][:, :7] * 0.2, axis=0), arm, atol=1e-12)
     np.testing.assert_array_equal(vel["actions"][:, 7], g)
     assert vel["velocity_saturated"].tolist() == [False, False, True, False]
+
+
+def test_chunk_len_fits_the_reply_to_openpis_stock_droid_client(umi):
+    """openpi's examples/droid/main.py asserts a [10, 8] chunk: a shorter model chunk is held at its
+    last target (zero velocity), a longer one cut; every per-step key follows; metadata says both."""
+    rs = np.random.default_rng(3)
+    arm_now = umi.arm_home()
+    arm = arm_now + np.cumsum(rs.uniform(-0.05, 0.05, (4, 7)), axis=0)
+    out = type("Out", (), dict(arm=arm, gripper=np.array([0.0, 0.2, 0.6, 1.0]), actions=rs.normal(size=(4, umi.nq)),
+                               state_tip_err=0.0, chunk_tip_err=np.array([1e-3, 2e-3, 3e-3, 4e-3])))
+    for n in (10, 2):
+        spec = ServingSpec(target=umi, image_size=224, action_horizon=4, wrist_native_hw=HW,
+                           action_space="joint_velocity", chunk_len=n)
+        r = reply(out, spec, arm_now)
+        assert r["actions"].shape == (n, 8) and r["qpos_actions"].shape == (n, umi.nq)
+        assert r["chunk_tip_err"].shape == r["velocity_saturated"].shape == (n,)
+        k = min(n, 4)
+        np.testing.assert_allclose(arm_now + np.cumsum(r["actions"][:k, :7] * 0.2, axis=0), arm[:k], atol=1e-12)
+        if n > 4:  # the held steps: no motion, the last gripper command, the last residual
+            np.testing.assert_array_equal(r["actions"][4:, :7], 0.0)
+            np.testing.assert_array_equal(r["actions"][4:, 7], 1.0)
+            np.testing.assert_array_equal(r["chunk_tip_err"][4:], 4e-3)
+            np.testing.assert_array_equal(r["qpos_actions"][4:], np.repeat(out.actions[-1:], n - 4, axis=0))
+        meta = metadata(spec)
+        assert meta["action_horizon"] == n and meta["model_action_horizon"] == 4
+    with pytest.raises(ValueError, match="chunk_len 0"):
+        ServingSpec(target=umi, image_size=224, action_horizon=4, wrist_native_hw=HW, chunk_len=0)

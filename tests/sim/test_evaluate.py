@@ -25,6 +25,11 @@ QUICK = ["--run", "still", "--embodiments", "franka_robotiq", "--tasks", "pick_p
     (["--run", "RUN"], "no run.json"),
     (["--run", "still", "--trials", "OLD"], "version"),
     (["--run", "still", "--no-state"], "for a trained run"),
+    (["--run", "still", "--trials", "MISSING"], "--trials .*missing.json: .*No such file"),
+    (["--run", "still", "--trials-per-task", "0"], "--trials-per-task 0: give a positive number"),
+    (["--run", "still", "--first", "0"], "--first 0: give a positive number"),
+    (["--run", "still", "--trials", "OLD", "--trials-per-task", "5"], "for the standard sets"),
+    (["--server", "ws://127.0.0.1:9"], "no policy server answered"),
 ])
 def test_bad_input_is_refused_before_writing(tmp_path, args, message):
     run = tmp_path / "run"
@@ -33,7 +38,8 @@ def test_bad_input_is_refused_before_writing(tmp_path, args, message):
     doc = json.loads(old.read_text())
     doc["version"] = 0
     old.write_text(json.dumps(doc))
-    args = [str(run) if a == "RUN" else str(old) if a == "OLD" else a for a in args]
+    args = [str(run) if a == "RUN" else str(old) if a == "OLD" else str(tmp_path / "missing.json") if a == "MISSING"
+            else a for a in args]
     out = tmp_path / "out"
     with pytest.raises(SystemExit, match=message):
         evaluate.main(args + ["--out", str(out)])
@@ -83,3 +89,34 @@ def test_results_tables_resume_and_refusal(tmp_path):
     assert [r["trial"] for r in again] == ["pick_place/000", "move/000"] and again[0] == recs[0]
     evaluate.main(QUICK + ["--out", str(out), "--overwrite", "--no-filmstrips"])
     assert len((out / "results.jsonl").read_text().splitlines()) == 2 and not (out / "filmstrips").exists()
+
+
+def test_a_run_that_fails_to_load_leaves_out_untouched(tmp_path):
+    """check_run passes (run.json, a step folder) but the policy cannot load: --out is not created, so a
+    plain re-run after fixing the run is not refused; --overwrite keeps the old results until a trial ends."""
+    run = tmp_path / "run"
+    (run / "3").mkdir(parents=True)
+    (run / "run.json").write_text("{}")
+    out = tmp_path / "out"
+    args = ["--run", str(run), "--embodiments", "franka_robotiq", "--tasks", "move", "--first", "1", "--max-steps", "8"]
+    with pytest.raises(Exception):  # noqa: B017  (whatever loading an empty run raises)
+        evaluate.main(args + ["--out", str(out)])
+    assert not out.exists()
+    evaluate.main(QUICK + ["--out", str(out)])
+    before = (out / "results.jsonl").read_text()
+    with pytest.raises(Exception):  # noqa: B017
+        evaluate.main(args + ["--out", str(out), "--overwrite"])
+    assert (out / "results.jsonl").read_text() == before
+
+
+def test_combine_refuses_an_evaluation_folder_and_duplicate_trials(tmp_path):
+    a = tmp_path / "a"
+    evaluate.main(QUICK + ["--out", str(a), "--no-filmstrips"])
+    with pytest.raises(SystemExit, match="evaluation's own folder"):
+        evaluate.main(["--combine", str(a), "--out", str(a)])
+    with pytest.raises(SystemExit, match="is in both"):
+        evaluate.main(["--combine", str(a), str(a), "--out", str(tmp_path / "t")])
+    evaluate.main(["--combine", str(a), "--out", str(tmp_path / "t")])
+    with pytest.raises(SystemExit, match="--overwrite"):
+        evaluate.main(["--combine", str(a), "--out", str(tmp_path / "t")])
+    evaluate.main(["--combine", str(a), "--out", str(tmp_path / "t"), "--overwrite"])
