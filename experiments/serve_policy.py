@@ -18,8 +18,10 @@ kept), runs one warm-up step per wrist-image form (the compile: minutes on CPU, 
 serves until Ctrl-C. Keys, replies, episodes, errors: `cloak_jax.serving` (server docstring).
 `--T-ee-cam`: the target's calibrated wrist camera in its flange frame: a 4 x 4 matrix as .npy,
 .txt or .json (a list, or {"T_ee_cam": ...}), or a calibration table row (.json/.jsonl with
-T_ee_cam_xyz and T_ee_cam_quat_wxyz, `experiments/calibrate.py`'s; one row). `--api-key` defaults
-to $CLOAK_SERVE_API_KEY (keeps the key out of the process list).
+T_ee_cam_xyz and T_ee_cam_quat_wxyz, `experiments/calibrate.py`'s; one row). `--T-src-trg`: a
+target on another arm (the YAM), its base pose in the source's base frame, the same file forms
+(`{"T_src_trg": ...}`); the simulator's YAM stands at `cloak_jax.sim.env.mount_pose(yam)`.
+`--api-key` defaults to $CLOAK_SERVE_API_KEY (keeps the key out of the process list).
 """
 
 from __future__ import annotations
@@ -39,8 +41,8 @@ import cloak_jax  # noqa: E402,F401  (sets the CPU XLA flag before jax starts)
 import numpy as np  # noqa: E402
 
 
-def read_T_ee_cam(path: str | Path) -> np.ndarray:
-    """A 4 x 4 T_ee_cam from .npy / .txt / .json / .jsonl (module docstring)."""
+def read_pose(path: str | Path, key: str = "T_ee_cam") -> np.ndarray:
+    """A 4 x 4 pose from .npy / .txt / .json / .jsonl (module docstring; a dict's `key` entry)."""
     from cloak_jax import transforms as tf
 
     p = Path(path)
@@ -55,12 +57,14 @@ def read_T_ee_cam(path: str | Path) -> np.ndarray:
         if isinstance(d, dict) and "T_ee_cam_xyz" in d:
             T = tf.make_T(tf.quat_wxyz_to_matrix(d["T_ee_cam_quat_wxyz"]), d["T_ee_cam_xyz"])
         else:
-            T = d["T_ee_cam"] if isinstance(d, dict) else d
+            if isinstance(d, dict) and key not in d:
+                raise ValueError(f"{p}: no {key!r} entry (it has {sorted(d)}); give a file holding the {key} pose")
+            T = d[key] if isinstance(d, dict) else d
     else:
         T = np.loadtxt(p)
     T = np.asarray(T, np.float64)
     if T.shape != (4, 4):
-        raise ValueError(f"{p}: T_ee_cam is {T.shape}; expected a 4 x 4 matrix")
+        raise ValueError(f"{p}: {key} is {T.shape}; expected a 4 x 4 matrix")
     return T
 
 
@@ -89,6 +93,8 @@ def main(argv=None) -> None:
     ap.add_argument("--run", required=True, help="a --checkpoint-dir of experiments/train.py")
     ap.add_argument("--target", default="franka_umi", help="cloak_jax.robots name of the robot served")
     ap.add_argument("--T-ee-cam", dest="T_ee_cam", help="the target's calibrated wrist-camera pose (file)")
+    ap.add_argument("--T-src-trg", dest="T_src_trg", help="a target on another arm: its base in the source's base "
+                    "frame (file, as --T-ee-cam's forms), e.g. the simulator's cloak_jax.sim.env.mount_pose(yam)")
     ap.add_argument("--mount-at-home", action="store_true",
                     help="a target on another arm (the YAM): its base where its grasp frame meets the source's at "
                          "home (cloak_jax.retarget.mount_at_home)")
@@ -134,10 +140,14 @@ def main(argv=None) -> None:
     from cloak_jax.serving import PolicyServer, spec_from_policy
 
     target = robots.load(args.target)
-    kw = {"T_ee_cam": None if args.T_ee_cam is None else read_T_ee_cam(args.T_ee_cam), "seed": args.seed,
+    if args.T_src_trg and args.mount_at_home:
+        raise SystemExit("give --T-src-trg FILE or --mount-at-home, not both")
+    kw = {"T_ee_cam": None if args.T_ee_cam is None else read_pose(args.T_ee_cam), "seed": args.seed,
           "num_steps": args.num_steps, "step": args.step, "ema": not args.no_ema,
           "retarget_options": {"device": args.retarget_device, **({"chain": False} if args.no_chain else {}),
                                **({} if args.src2trg_iters is None else {"src2trg_iters": args.src2trg_iters})}}
+    if args.T_src_trg:
+        kw["T_src_trg"] = read_pose(args.T_src_trg, "T_src_trg")
     if args.mount_at_home:
         from cloak_jax.runs import read_run  # the run's own record (deployment never imports training)
 

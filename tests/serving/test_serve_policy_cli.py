@@ -27,10 +27,18 @@ def test_T_ee_cam_reads_from_npy_txt_json_and_a_calibration_row(tmp_path):
            "T_ee_cam_quat_wxyz": tf.matrix_to_quat_wxyz(T[:3, :3]).tolist()}
     (tmp_path / "row.jsonl").write_text(json.dumps(row) + "\n")
     for name in ("T.npy", "T.txt", "T.json", "Td.json", "row.jsonl"):
-        np.testing.assert_allclose(serve_policy.read_T_ee_cam(tmp_path / name), T, atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(serve_policy.read_pose(tmp_path / name), T, atol=1e-9, err_msg=name)
     (tmp_path / "two.jsonl").write_text(json.dumps(row) + "\n" + json.dumps(row) + "\n")
     with pytest.raises(ValueError, match="has 2 rows"):
-        serve_policy.read_T_ee_cam(tmp_path / "two.jsonl")
+        serve_policy.read_pose(tmp_path / "two.jsonl")
     np.save(tmp_path / "bad.npy", np.eye(3))
     with pytest.raises(ValueError, match="expected a 4 x 4"):
-        serve_policy.read_T_ee_cam(tmp_path / "bad.npy")
+        serve_policy.read_pose(tmp_path / "bad.npy")
+
+
+def test_T_src_trg_reads_its_own_key(tmp_path):
+    T = tf.make_T(tf.euler_xyz_to_matrix([0.0, 0.0, 0.4]), [0.1, -0.2, 0.05])
+    (tmp_path / "mount.json").write_text(json.dumps({"T_src_trg": T.tolist()}))
+    np.testing.assert_allclose(serve_policy.read_pose(tmp_path / "mount.json", "T_src_trg"), T, atol=1e-12)
+    with pytest.raises(ValueError, match="no 'T_ee_cam' entry"):
+        serve_policy.read_pose(tmp_path / "mount.json")  # a T_src_trg file is not a T_ee_cam
