@@ -110,12 +110,14 @@ def check_run(run: str) -> None:
 
 def server_metadata(a) -> dict:
     """The --server's metadata (it must answer, and be a cloak-jax policy server)."""
+    import websockets
+
     from cloak_jax.serving.client import PolicyClient, ServerError
 
     try:
         with PolicyClient(a.server, api_key=a.api_key, timeout=30) as c:
             meta = dict(c.metadata)
-    except (OSError, ServerError, TimeoutError) as e:
+    except (OSError, ServerError, TimeoutError, websockets.exceptions.WebSocketException) as e:
         raise SystemExit(f"--server {a.server}: no policy server answered ({type(e).__name__}: {e}); start one with "
                          f"experiments/serve_policy.py, or check the address and --api-key") from None
     if meta.get("server") != "cloak-jax" or "target" not in meta:
@@ -231,7 +233,7 @@ def run_jobs(jobs: list[tuple[str, dict, bool]], spec: dict, out: Path, put) -> 
         finally:
             for env in envs:
                 env.close()
-        for rec, (_, _, film) in zip(recs, group):
+        for rec, (_, _, film) in zip(recs, group):  # (a server's connections close with the process)
             rec["method"] = spec["method"]
             if film:
                 from cloak_jax.figures import sim as figure
@@ -327,6 +329,7 @@ def main(argv=None) -> None:
         raise SystemExit(f"--server {a.server} serves {served['target']}, so it runs on that robot only; drop "
                          f"--embodiments {' '.join(embs)} (or start a server for each robot)")
     if served:
+        a.server = a.server if a.server.startswith(("ws://", "wss://")) else f"ws://{a.server}"  # as PolicyClient
         a.run = a.server
     else:
         check_run(a.run)
@@ -357,14 +360,17 @@ def main(argv=None) -> None:
     if served:  # what the server said it serves (no key)
         manifest["server"] = {k: served.get(k) for k in ("target", "source", "variant", "action_horizon")}
     records = prepare_out(out, manifest, a)
+    t_start = time.time()
 
     def start_out():
         """--out is written when the first trial has finished (a policy that fails to load or run leaves
         it as it was): the old results go (--overwrite), then the manifest and the records kept."""
         if a.overwrite and out.exists():
-            for f in (RESULTS, MANIFEST, "table.md", "table.csv", "bars.png"):
-                (out / f).unlink(missing_ok=True)
-            shutil.rmtree(out / "filmstrips", ignore_errors=True)
+            for name in (RESULTS, MANIFEST, "table.md", "table.csv", "bars.png"):
+                (out / name).unlink(missing_ok=True)
+            for png in (out / "filmstrips").glob("*.png"):  # the old run's (this run's may already be there)
+                if png.stat().st_mtime < t_start:
+                    png.unlink()
         out.mkdir(parents=True, exist_ok=True)
         (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
         (out / RESULTS).write_text("".join(json.dumps(r) + "\n" for r in records))  # drops a torn last line
@@ -417,7 +423,7 @@ def main(argv=None) -> None:
     finally:
         if f is not None:
             f.close()
-    bar.close()
+        bar.close()
     write_summary(records, out)
     print(f"{len(jobs)} trials in {time.perf_counter() - t0:.0f} s")
     print(time_split(records[len(done):]))

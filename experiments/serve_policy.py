@@ -54,7 +54,7 @@ def read_pose(path: str | Path, key: str = "T_ee_cam") -> np.ndarray:
         if len(rows) != 1:
             raise ValueError(f"{p} has {len(rows)} rows; give one calibration (one episode's row, or their mean)")
         d = rows[0]
-        if isinstance(d, dict) and "T_ee_cam_xyz" in d:
+        if key == "T_ee_cam" and isinstance(d, dict) and "T_ee_cam_xyz" in d:  # a calibrate.py row
             T = tf.make_T(tf.quat_wxyz_to_matrix(d["T_ee_cam_quat_wxyz"]), d["T_ee_cam_xyz"])
         else:
             if isinstance(d, dict) and key not in d:
@@ -130,6 +130,11 @@ def main(argv=None) -> None:
         logging.getLogger(name).setLevel(logging.INFO)
     log = logging.getLogger("serve_policy")
     from cloak_jax.serving import non_loopback_warning
+
+    if args.chunk_len is not None and args.chunk_len < 1:  # refused now, not after minutes of loading
+        raise SystemExit(f"--chunk-len {args.chunk_len}: give a positive number of steps per reply")
+    if args.record and any(Path(args.record).glob("conn*")):
+        raise SystemExit(f"--record {args.record} already holds a recording: give another folder or empty it")
 
     early = non_loopback_warning(args.host, args.api_key)
     if early:  # now, not minutes later after loading and warm-up (the server repeats it when it binds)

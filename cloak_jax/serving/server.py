@@ -110,7 +110,8 @@ class _Failure:
 
 
 class PolicyServer:
-    """Serves `policy` (a `cloak_jax.policy.Policy`, or anything with its `infer` / `reset`)."""
+    """Serves `policy` (a `cloak_jax.policy.Policy`, or anything with its `infer`, `reset` and
+    `episode` property: the handle the server keeps per connection)."""
 
     def __init__(self, policy: Any, spec: ServingSpec, *, host: str = "127.0.0.1", port: int = 8000,
                  api_key: str | None = None, max_request_bytes: int | None = None,

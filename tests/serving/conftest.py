@@ -138,7 +138,11 @@ def run_load(server, n_clients: int, n_req: int, warm: int, make_request, check)
 
     def poll(stop):
         while not stop.is_set():
-            status, _ = healthz(server.port)
+            try:
+                status, _ = healthz(server.port)
+            except Exception as e:  # noqa: BLE001  (a timed-out health check is a failure to report, not a dead poller)
+                errors.append(f"health check: {e!r}")
+                status = None
             health.append((status, server.stats["requests"]))  # how far the load was when it answered
             time.sleep(0.02)
 

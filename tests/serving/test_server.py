@@ -9,7 +9,6 @@ import subprocess
 import sys
 import threading
 import time
-import urllib.request
 
 import numpy as np
 import pytest
@@ -193,8 +192,9 @@ def test_each_connection_is_an_episode_reset_also_on_request(stub_server, umi):
     b.infer(request(rs, umi))
     assert len(policy.resets) == 3 and policy.resets[2] == (None, None)  # a new connection: a new episode
     a.infer(request(rs, umi))  # back to a: its own episode, where it left off (no reset)
-    assert len(policy.resets) == 3 and policy.restores == [{"seed": 5, "calls": 2}]
-    assert policy.episode == {"seed": 5, "calls": 2} and ra["actions"].shape == (4, 8)
+    assert len(policy.resets) == 3 and len(policy.restores) == 1
+    assert policy.restores[0] is policy.episode and policy.episode == {"seed": 5, "calls": 2}  # a's own handle
+    assert ra["actions"].shape == (4, 8)
 
 
 def test_record_dir_keeps_every_request_and_reply(stub_server, umi, tmp_path):
@@ -266,7 +266,7 @@ def test_evaluate_server_runs_the_simulator_through_the_wire(stub_server, tmp_pa
     with pytest.raises(SystemExit, match="serves franka_umi"):
         evaluate.main(["--server", url, "--embodiments", "franka_robotiq", "--out", str(out)])
     assert not out.exists()
-    evaluate.main(["--server", url, "--tasks", "move", "--first", "1", "--max-steps", "12", "--batch", "2",
+    evaluate.main(["--server", url[len("ws://"):], "--tasks", "move", "--first", "1", "--max-steps", "12", "--batch", "2",
                    "--no-filmstrips", "--out", str(out)])
     rec = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert [(r["embodiment"], r["method"], r["steps"]) for r in rec] == [("franka_umi", "server_cloak", 12)]

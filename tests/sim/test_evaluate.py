@@ -87,8 +87,9 @@ def test_results_tables_resume_and_refusal(tmp_path):
     evaluate.main(QUICK + ["--out", str(out), "--resume"])
     again = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert [r["trial"] for r in again] == ["pick_place/000", "move/000"] and again[0] == recs[0]
-    evaluate.main(QUICK + ["--out", str(out), "--overwrite", "--no-filmstrips"])
-    assert len((out / "results.jsonl").read_text().splitlines()) == 2 and not (out / "filmstrips").exists()
+    evaluate.main(QUICK + ["--out", str(out), "--overwrite"])  # this run's filmstrips kept, the old ones replaced
+    assert len((out / "results.jsonl").read_text().splitlines()) == 2
+    assert (out / "filmstrips" / "franka_robotiq_pick_place.png").is_file()
 
 
 def test_a_run_that_fails_to_load_leaves_out_untouched(tmp_path):
