@@ -39,7 +39,8 @@ CHECKPOINT_ITEMS = ("state", "data", "extra")  # the items of a <dir>/<step> che
 # Fields added to TrainConfig after runs were written, with the value those runs implicitly had
 # (a run.json without the field ran so; resuming it needs the same value, not the new default).
 ADDED_FIELDS: dict[str, Any] = {"tokenizer": "byte", "image_augment": False, "norm_stats": None, "state_dropout": 0.0,
-                                 "action_horizon": None, "delta_actions": False, "vit_posemb": None}
+                                 "action_horizon": None, "delta_actions": False, "vit_posemb": None,
+                                 "init_vision": None}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -57,6 +57,7 @@ class TrainConfig:
     vit_posemb: str | None = None  # override the ViT's position embeddings: learn | sincos2d (fixed, for
     #   from-scratch training: nearby patches get nearby codes); openpi's weights need learn
     init_weights: str | None = None  # openpi pi0.5 params dir (orbax) to start from; None: random init
+    init_vision: str | None = None  # a pre-trained ViT (experiments/pretrain_vision.py's .npz) for Pi05.img
     tokenizer: str = "byte"  # prompt tokenizer: "byte" (offline, random-init models) or a SentencePiece
     #   .model path; openpi's weights need PaliGemma's (gs://big_vision/paligemma_tokenizer.model)
     seed: int = 0  # root PRNG seed: init, per-step noise and augmentation keys
@@ -141,6 +142,9 @@ class TrainConfig:
             raise ValueError(f"init_weights = {self.init_weights!r} (openpi's pi0.5) has learned ViT position "
                              f"embeddings; vit_posemb = {self.vit_posemb!r} has none to load them into. Drop "
                              "--vit-posemb (or pass learn) to start from openpi's weights")
+        if self.init_vision and self.init_weights:
+            raise ValueError(f"init_vision = {self.init_vision!r} and init_weights = {self.init_weights!r} both set "
+                             "the ViT: give one (openpi's weights include theirs)")
         if self.init_weights and self.tokenizer == "byte":
             raise ValueError(f"init_weights = {self.init_weights!r} (openpi's pi0.5) reads prompts in PaliGemma's "
                              f"SentencePiece vocabulary, but tokenizer = 'byte' would feed it byte ids (id 1 is "

@@ -34,66 +34,6 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 
-def target_xy(trial: dict) -> np.ndarray:
-    return np.asarray(trial["towel"]["pos"][:2] if trial["task"] == "fold" else trial["objects"][0]["pos"][:2])
-
-
-def name_code(trial: dict, colors: list[str], kinds: list[str], tasks: list[str]) -> np.ndarray:
-    """One-hot task, colour and kind of the prompt's object (the towel: its task only)."""
-    v = np.zeros(len(tasks) + len(colors) + len(kinds), np.float32)
-    v[tasks.index(trial["task"])] = 1
-    if trial["task"] != "fold":
-        o = trial["objects"][0]
-        v[len(tasks) + colors.index(o["color"])] = 1
-        v[len(tasks) + len(colors) + kinds.index(o["kind"])] = 1
-    return v
-
-
-def object_codes(trial: dict, colors: list[str], kinds: list[str], tasks: list[str], m: int) -> np.ndarray:
-    """[m, code] the name code of each of the scene's objects (row 0 the prompt's: the towel for fold), zero-padded."""
-    out = np.zeros((m, len(tasks) + len(colors) + len(kinds)), np.float32)
-    rows = [name_code(trial, colors, kinds, tasks)]
-    for o in trial["objects"][1:] if trial["task"] != "fold" else trial["objects"]:
-        rows.append(name_code({"task": trial["task"], "objects": [o]}, colors, kinds, tasks))
-    out[: min(m, len(rows))] = np.stack(rows)[:m]
-    return out
-
-
-def object_points(trial: dict, m: int) -> tuple[np.ndarray, np.ndarray]:
-    """([m, 3] world centres in object_codes' order, [m] present): the prompt's object (the towel for fold), then
-    the others."""
-    first = trial["towel"] if trial["task"] == "fold" else trial["objects"][0]
-    rest = trial["objects"] if trial["task"] == "fold" else trial["objects"][1:]
-    from cloak_jax.scene import TABLE_Z
-
-    top = list(first["pos"][:3]) if len(first["pos"]) >= 3 else list(first["pos"][:2]) + [TABLE_Z]  # the towel: on the table
-    pts = [top] + [list(o["pos"][:3]) for o in rest]
-    xyz, ok = np.zeros((m, 3)), np.zeros(m, bool)
-    n = min(m, len(pts))
-    xyz[:n], ok[:n] = np.asarray(pts[:n], np.float64), True
-    return xyz, ok
-
-
-def camera_for(trial: dict, camera: str, wrist: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """(T_world_cam, K letterboxed to 224 x 224) of a render_scenes.py first frame (home pose, nominal wrist camera)."""
-    from cloak_jax import scene
-    from cloak_jax.letterbox import letterbox_intrinsics
-
-    T, K = wrist if camera == "wrist" else scene.exterior_camera(np.random.default_rng([trial["scene_seed"], 1]))
-    return T, np.asarray(letterbox_intrinsics(K, scene.HEIGHT, scene.WIDTH, 224, 224))
-
-
-def patch_of(xyz: np.ndarray, T: np.ndarray, K: np.ndarray, grid: int, patch: int) -> np.ndarray:
-    """[m] row-major patch index of each point's pixel in the 224 frame; -1 behind the camera or off the frame."""
-    pc = (np.linalg.inv(T) @ np.c_[xyz, np.ones(len(xyz))].T)[:3].T
-    uvw = pc @ K.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
-    c, r = np.floor((u + 0.5) / patch), np.floor((v + 0.5) / patch)
-    ok = (pc[:, 2] > 1e-3) & (c >= 0) & (c < grid) & (r >= 0) & (r < grid)
-    return np.where(ok, r * grid + c, -1).astype(np.int32)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None, help="a make_dataset.py --sim dataset: its training episodes' first "
@@ -137,7 +77,9 @@ def main(argv=None) -> int:
 
     from cloak_jax.model import ViTConfig
     from cloak_jax.model.vit import ViT
+    from cloak_jax.sim.labels import name_code, scene_labels, target_xy, vocab
     from cloak_jax.sim.tasks import TASKS
+    from cloak_jax.train.vision import LocateHead, attend_ce, locate_loss, near_rate, to_input
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from overfit_first_frames import samples
@@ -163,8 +105,7 @@ def main(argv=None) -> int:
         tr_trials, tr_img = tr_trials[: a.train_limit], tr_img[: a.train_limit * ftr]
     if a.blank:  # one place for both sources (dataset frames and rendered scenes)
         tr_img, te_img = np.full_like(tr_img, 128), np.full_like(te_img, 128)
-    colors = sorted({o["color"] for t in tr_trials + te_trials for o in t["objects"]})
-    kinds = sorted({o["kind"] for t in tr_trials + te_trials for o in t["objects"]})
+    colors, kinds = vocab(tr_trials + te_trials)
     rep = lambda v, f: np.repeat(np.asarray(v), f, axis=0)  # noqa: E731  frames 0..F-1 of each episode
     ytr, yte = rep([target_xy(t) for t in tr_trials], ftr), rep([target_xy(t) for t in te_trials], fte)
     ctr = rep([name_code(t, colors, kinds, list(TASKS)) for t in tr_trials], ftr)
@@ -177,27 +118,11 @@ def main(argv=None) -> int:
     if a.aux != "none" and not a.train_scenes:
         raise SystemExit("--aux needs rendered scenes (--train-scenes / --held-out-scenes): a dataset's frames have "
                          "perturbed wrist cameras and a moving arm, so their projections are not known here")
-    m_obj = 6
-    grid_p, patch_px = 224 // 14, 14
+    grid_p = 224 // 14
     if a.train_scenes:
-        from cloak_jax import robots
-        from cloak_jax.sim.env import SimEnv
-
-        env = SimEnv(robots.load(robots.SOURCE), tr_trials[0], render=False)  # home pose, nominal wrist camera
-        wrist = (env.T_world_ee() @ env.T_ee_cam, env.K_wrist)
-        env.close()
-
-        def aux_targets(trials):
-            codes = np.stack([object_codes(t, colors, kinds, list(TASKS), m_obj) for t in trials])
-            where = []
-            for t in trials:
-                xyz, ok = object_points(t, m_obj)
-                idx = patch_of(xyz, *camera_for(t, a.camera, wrist), grid_p, patch_px)
-                where.append(np.where(ok, idx, -1))
-            return codes, np.stack(where).astype(np.int32)
-
-        otr_code, otr_patch = aux_targets(tr_trials)
-        ote_code, ote_patch = aux_targets(te_trials)
+        otr = scene_labels(tr_trials, a.camera, colors, kinds, list(TASKS))
+        ote = scene_labels(te_trials, a.camera, colors, kinds, list(TASKS))
+        otr_code, otr_patch, ote_patch = otr["object_codes"], otr["object_patch"], ote["object_patch"]
         print(f"objects in frame: train {np.mean(otr_patch[:, 0] >= 0):.3f} of targets, "
               f"{np.mean(otr_patch >= 0):.3f} of slots")
 
@@ -215,10 +140,7 @@ def main(argv=None) -> int:
                 ch = [3, a.width // 2, a.width // 2, a.width, a.width]
                 self.convs = nnx.List([nnx.Conv(ch[i], ch[i + 1], (3, 3), strides=2, rngs=rngs) for i in range(4)])
                 self.pos = nnx.Param(0.02 * jax.random.normal(rngs.params(), (14 * 14, a.width)))
-            self.query = nnx.Linear(ctr.shape[1], a.width, rngs=rngs)
-            self.value = nnx.Linear(ctr.shape[1], a.width, rngs=rngs)
-            self.head = nnx.Sequential(nnx.Linear(2 * a.width, a.width, rngs=rngs), nnx.gelu,
-                                       nnx.Linear(a.width, 2, rngs=rngs))
+            self.locate = LocateHead(a.width, ctr.shape[1], rngs=rngs)
 
         def tokens(self, img):
             if a.encoder == "vit":
@@ -229,35 +151,31 @@ def main(argv=None) -> int:
             return x.reshape(x.shape[0], -1, x.shape[-1]) + self.pos[...]
 
         def logits(self, tok, code):  # [b, ..., p]: where the query of each name code looks
-            return jnp.einsum("bpw,b...w->b...p", tok, self.query(code)) / np.sqrt(a.width)
+            return self.locate.logits(tok, code)
 
         def __call__(self, img, code, tok=None):
             tok = self.tokens(img) if tok is None else tok
-            att = jax.nn.softmax(self.logits(tok, code), -1)  # which object to look for
-            if a.readout == "softargmax":  # the expected (row, col) in [-1, 1], padded to the pooled width
-                g = self.grid
-                rc = np.stack(np.meshgrid(np.arange(g), np.arange(g), indexing="ij"), -1).reshape(-1, 2) / (g - 1) * 2 - 1
-                pooled = jnp.einsum("bp,pk->bk", att, jnp.asarray(rc, jnp.float32))
-                pooled = jnp.pad(pooled, ((0, 0), (0, a.width - 2)))
-            else:
-                pooled = jnp.einsum("bp,bpw->bw", att, tok)
-            return self.head(jnp.concatenate([pooled, self.value(code)], -1))
+            if a.readout == "pool":
+                return self.locate(tok, code)
+            # softargmax: the attention's expected (row, col) in [-1, 1], padded to the pooled width
+            att = jax.nn.softmax(self.logits(tok, code), -1)
+            g = self.grid
+            rc = np.stack(np.meshgrid(np.arange(g), np.arange(g), indexing="ij"), -1).reshape(-1, 2) / (g - 1) * 2 - 1
+            pooled = jnp.pad(jnp.einsum("bp,pk->bk", att, jnp.asarray(rc, jnp.float32)), ((0, 0), (0, a.width - 2)))
+            return self.locate.out(jnp.concatenate([pooled, self.locate.value(code)], -1))
 
     model = Probe(nnx.Rngs(0))
     opt = nnx.Optimizer(model, optax.adamw(optax.cosine_decay_schedule(a.learning_rate, a.steps)), wrt=nnx.Param)
-    to_in = lambda im: jnp.asarray(im, jnp.float32) / 127.5 - 1.0  # noqa: E731
+    to_in = to_input
 
     @nnx.jit
     def step(model, opt, img, code, y, ocode, opatch):
         def loss_fn(m):
             tok = m.tokens(img)
+            if a.readout == "pool":  # the library's objective (cloak_jax.train.vision.locate_loss)
+                return locate_loss(m.locate, tok, code, y, ocode, opatch, a.aux_weight if a.aux == "attend" else 0.0)
             loss = jnp.mean((m(img, code, tok) - y) ** 2)
-            if a.aux == "attend":  # cross-entropy of each present object's attention against its patch
-                lp = jax.nn.log_softmax(m.logits(tok, ocode), -1)  # [b, m, p]
-                ok = opatch >= 0
-                ce = -jnp.take_along_axis(lp, jnp.maximum(opatch, 0)[..., None], -1)[..., 0]
-                loss = loss + a.aux_weight * jnp.sum(jnp.where(ok, ce, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
-            return loss
+            return loss + a.aux_weight * attend_ce(m.locate, tok, ocode, opatch) if a.aux == "attend" else loss
         loss, g = nnx.value_and_grad(loss_fn)(model)
         opt.update(model, g)
         return loss
@@ -266,15 +184,10 @@ def main(argv=None) -> int:
     def look(model, img, code):  # the target query's most attended patch
         return jnp.argmax(model.logits(model.tokens(img), code), -1)
 
-    def near_rate(got, patch):  # share of scenes whose chosen patch is the target's or one of its 8 neighbours
-        ok = patch >= 0
-        near = (np.abs(got // grid_p - patch // grid_p) <= 1) & (np.abs(got % grid_p - patch % grid_p) <= 1)
-        return float(np.mean(near[ok]))
-
     def hit_rate(img, code, patch):  # the target query's most attended patch
         got = np.concatenate([np.asarray(look(model, to_in(img[i:i + 64]), jnp.asarray(code[i:i + 64])))
                               for i in range(0, len(img), 64)])
-        return near_rate(got, patch)
+        return near_rate(got, patch, grid_p)
 
     @nnx.jit
     def predict(model, img, code):

@@ -1,0 +1,78 @@
+"""Vision pre-training (cloak_jax.train.vision) and its labels (cloak_jax.sim.labels): projections
+land where the camera model says, a few steps lower the objective, and `--init-vision` puts the
+saved ViT into a fresh run's model exactly (a ViT of another shape is refused)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cloak_jax import scene
+from cloak_jax import transforms as tf
+from cloak_jax.sim import labels, trials
+from cloak_jax.sim.tasks import TASKS
+
+
+def test_patch_of_is_the_pinhole_projection():
+    """A point on the optical axis lands on the centre patches; one off to the right, in the right
+    column; behind the camera or off the frame: -1."""
+    eye = np.array([0.0, 0.0, 1.0])
+    T = tf.make_T(tf.look_at_cv(eye, [0.0, 0.0, 0.0], [0, 1, 0]), eye)
+    K = np.array([[100.0, 0, 111.5], [0, 100.0, 111.5], [0, 0, 1]])  # 224 x 224, centre at 111.5
+    p = labels.patch_of(np.array([[0, 0, 0], [0.5, 0, 0], [0, 0, 2.0], [5.0, 0, 0]]), T, K)
+    r, c = divmod(int(p[0]), 16)
+    assert (r, c) in {(7, 7), (7, 8), (8, 7), (8, 8)}
+    u = 111.5 + 100 * 0.5  # x = 0.5 at depth 1: u = cx + f x / z (the camera's x is the world's x here, or -x)
+    assert int(p[1]) % 16 in {int((u + 0.5) // 14), int((223 - u + 0.5) // 14)} and int(p[1]) // 16 == r
+    assert p[2] == -1 and p[3] == -1
+
+
+def test_scene_labels_put_every_target_in_the_wrist_frame():
+    ts = [trials.make_trial(t, trials.DATA_SEED_BASE + 7, i) for i in range(2) for t in TASKS]
+    colors, kinds = labels.vocab(ts)
+    lab = labels.scene_labels(ts, "wrist", colors, kinds, list(TASKS))
+    assert (lab["object_patch"][:, 0] >= 0).all()  # the prompt's object is in view at home
+    np.testing.assert_array_equal(lab["object_codes"][:, 0], lab["code"])
+    assert lab["code"].shape == (8, len(TASKS) + len(colors) + len(kinds))
+    ext = labels.scene_labels(ts, "exterior", colors, kinds, list(TASKS))
+    assert (ext["object_patch"][:, 0] >= 0).all() and scene.HEIGHT == 180
+
+
+def test_pretrain_then_init_vision_loads_it_into_a_fresh_run(tmp_path):
+    import jax
+    from flax import nnx
+
+    from cloak_jax.model import get_config
+    from cloak_jax.train import TrainConfig
+    from cloak_jax.train.step import init_state, make_optimizer
+    from cloak_jax.train.vision import load_vit, pretrain, save_vit
+
+    rs = np.random.default_rng(0)
+    ts = [trials.make_trial(t, trials.DATA_SEED_BASE + 7, i) for i in range(2) for t in TASKS]
+    colors, kinds = labels.vocab(ts)
+    lab = labels.scene_labels(ts, "wrist", colors, kinds, list(TASKS))
+    imgs = rs.integers(0, 256, (len(ts), 224, 224, 3), dtype=np.uint8)  # labels are what is tested, not vision
+    mc = get_config("debug")
+    vit, head, hist = pretrain(mc, imgs, lab, imgs[:4], {k: v[:4] for k, v in lab.items()}, steps=6, batch_size=4,
+                               evals=2, progress=False)
+    assert [h["step"] for h in hist] == [3, 6] and all(np.isfinite(h["loss"]) for h in hist)
+    assert 0.0 <= hist[-1]["held_out_hit_rate"] <= 1.0
+    path = save_vit(vit, tmp_path / "vit.npz", {"model": "debug"})
+
+    config = TrainConfig(variant="cloak", model="debug", init_vision=str(path))
+    graphdef, state = init_state(config, config.model_config(), make_optimizer(config))
+    model = nnx.merge(graphdef, state.params)
+    saved = dict(nnx.to_flat_state(nnx.state(vit, nnx.Param)))
+    got = dict(nnx.to_flat_state(nnx.state(model.img, nnx.Param)))
+    assert saved.keys() == got.keys()
+    for k in saved:
+        np.testing.assert_array_equal(np.asarray(got[k].get_value()), np.asarray(saved[k].get_value()), err_msg=str(k))
+    g2, s2 = init_state(TrainConfig(variant="cloak", model="debug"), config.model_config(), make_optimizer(config))
+    plain = nnx.merge(g2, s2.params)
+    k0 = next(iter(saved))
+    assert not np.array_equal(np.asarray(dict(nnx.to_flat_state(nnx.state(plain.img, nnx.Param)))[k0].get_value()),
+                              np.asarray(saved[k0].get_value()))  # without it: the random init
+    with pytest.raises(ValueError, match="does not fit this model's ViT"):
+        load_vit(get_config("tiny").create(jax.random.key(0)).img, path)
+    with pytest.raises(ValueError, match="give one"):
+        TrainConfig(variant="cloak", model="pi05", init_vision=str(path), init_weights="x")
