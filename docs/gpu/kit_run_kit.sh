@@ -203,33 +203,52 @@ bench_generalize() {  # issue 22: does the image reading transfer to unseen scen
   for m in images blank; do tail -c 600 "$OUT/gen_$m.log" | tr '\r' '\n' | tail -2; done
 }
 
-bench_localize() {  # issue 22: does from-scratch perception transfer with more scenes? (docs/sim/localize_probe.py)
-  # KIT_LOC_SCENES training scenes per task (seed 7), KIT_LOC_HELD (128) held-out per task (seed 8), rendered on the host's cores;
-  # then the probe on the GPU for each KIT_LOC_LIMITS prefix x KIT_LOC_VARIANTS ('|'-separated probe arguments)
-  # rendered in chunks of KIT_LOC_CHUNK per task, each kept once written: a call cut short resumes on a warm machine
-  local n=${KIT_LOC_SCENES:-2500} c=${KIT_LOC_CHUNK:-500} first lim v variants files
+SCENE_FILES=""
+kit_scenes() {  # KIT_LOC_SCENES training scenes per task (seed 7) + KIT_LOC_HELD (128) held-out per task (seed 8),
+  # rendered on the host's cores in chunks of KIT_LOC_CHUNK per task, each kept once written (a call cut short
+  # resumes on a warm machine); sets SCENE_FILES; returns 1 if the deadline stopped it before the last chunk
+  local n=${KIT_LOC_SCENES:-2500} c=${KIT_LOC_CHUNK:-500} first
   mkdir -p out/scenes
   for ((first = 0; first < n; first += c)); do
     [ -f "out/scenes/train_$first.npz" ] && continue
     if [ -n "${KIT_DEADLINE_S:-}" ] && [ $((KIT_DEADLINE_S - SECONDS)) -lt 150 ]; then
-      log "deadline: scenes rendered up to $first per task; call again on the warm machine to go on"; return 0
+      log "deadline: scenes rendered up to $first per task; call again on the warm machine to go on"; return 1
     fi
     JAX_PLATFORMS=cpu "$PY" docs/sim/render_scenes.py --per-task $((first + c > n ? n - first : c)) --first "$first" \
       --seed 7 --workers 16 --out "out/scenes/train_$first.npz" 2>&1 | tail -1
   done
-  files=$(for ((first = 0; first < n; first += c)); do echo "out/scenes/train_$first.npz"; done)
+  SCENE_FILES=$(for ((first = 0; first < n; first += c)); do echo "out/scenes/train_$first.npz"; done)
   [ -f out/scenes/held.npz ] || JAX_PLATFORMS=cpu "$PY" docs/sim/render_scenes.py --per-task "${KIT_LOC_HELD:-128}" --seed 8 \
     --workers 16 --out out/scenes/held.npz 2>&1 | tail -1
+}
+
+bench_localize() {  # issue 22: does from-scratch perception transfer with more scenes? (docs/sim/localize_probe.py)
+  # the probe on the GPU for each KIT_LOC_LIMITS prefix x KIT_LOC_VARIANTS ('|'-separated probe arguments)
+  local lim v variants
+  kit_scenes || return 0
   IFS='|' read -ra variants <<< "${KIT_LOC_VARIANTS:---camera exterior|--camera wrist}"
   for lim in ${KIT_LOC_LIMITS:-840 10000}; do
     for v in "${variants[@]}"; do
       log "localize_probe --train-limit $lim $v ${KIT_LOC_ARGS:-}"
       # shellcheck disable=SC2086
       JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_LOC_S:-240}" "$PY" docs/sim/localize_probe.py \
-        --train-scenes $files --held-out-scenes out/scenes/held.npz --train-limit "$lim" $v \
+        --train-scenes $SCENE_FILES --held-out-scenes out/scenes/held.npz --train-limit "$lim" $v \
         ${KIT_LOC_ARGS:-} 2>&1 | grep -v "probe:" | grep -E "held_out|train_samples|wall_s"
     done
   done
+}
+
+bench_vision() {  # issue 22: pre-train the policy's ViT on the rendered scenes (experiments/pretrain_vision.py),
+  # for `train.py --init-vision out/vision/<model>_wrist.npz` (e.g. KIT_RUNS="sim_cloak_iv sim_cloak --init-vision ...")
+  local m=${KIT_VISION_MODEL:-sim}
+  kit_scenes || return 1
+  [ -f "out/vision/${m}_wrist.npz" ] && { log "out/vision/${m}_wrist.npz present (warm machine): kept"; return 0; }
+  log "pretrain_vision --model $m ${KIT_VISION_ARGS:-}"
+  # shellcheck disable=SC2086
+  JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_VISION_S:-400}" "$PY" experiments/pretrain_vision.py --model "$m" \
+    --train-scenes $SCENE_FILES --held-out-scenes out/scenes/held.npz --out "out/vision/${m}_wrist.npz" \
+    --no-progress ${KIT_VISION_ARGS:-} 2>&1 | tail -22
+  cp "out/vision/${m}_wrist.npz.json" "$OUT/vision_${m}_wrist.json" 2>/dev/null
 }
 
 # KIT_RUNS: ';'-separated runs "name config [train.py args]", trained side by side, each in out/train/<name>
