@@ -16,6 +16,8 @@ the limit.
     python docs/sim/localize_probe.py --data out/data/gen1200 --steps 1500 --blank   # control
     # more scenes than demonstrations (render_scenes.py: one frame each, no expert)
     python docs/sim/localize_probe.py --train-scenes out/scenes/s7.npz --held-out-scenes out/scenes/s8.npz
+    # every object's attention told which patch it sits on (dense simulator labels; rendered scenes only)
+    python docs/sim/localize_probe.py --train-scenes out/scenes/s7.npz --held-out-scenes out/scenes/s8.npz --aux attend
     # the inductive-bias control: a small CNN to a 14 x 14 grid instead of the ViT, same readout
     python docs/sim/localize_probe.py --data out/data/gen1200 --camera wrist --encoder cnn
 """

@@ -24,7 +24,8 @@ def from_json(path: Path) -> dict:
     a = r["args"]
     frames = a["frames"] if a.get("data") else 1  # a dataset's episodes give `frames` samples each
     return {"scenes": r["train_samples"] // frames, "camera": a["camera"], "encoder": a.get("encoder", "vit"),
-            "look": "fixed" if "fixed" in str(a.get("train_scenes")) else "random", "rmse": r["held_out_rmse_m"],
+            "look": "fixed" if "fixed" in str(a.get("train_scenes")) else "random", "aux": a.get("aux", "none"),
+            "rmse": r["held_out_rmse_m"],
             "floor": r["held_out_task_mean_rmse_m"], "steps": a["steps"], "source": path.name}
 
 
@@ -38,7 +39,8 @@ def from_kit_log(path: Path) -> list[dict]:
             cam = re.search(r"--camera (\w+)", args)
             enc = re.search(r"--encoder (\w+)", args)
             steps = re.search(r"--steps (\d+)", args)
-            cur = {"limit": int(m.group(1)), "camera": cam.group(1) if cam else "exterior",
+            aux = re.search(r"--aux (\w+)", args)
+            cur = {"limit": int(m.group(1)), "camera": cam.group(1) if cam else "exterior", "aux": aux.group(1) if aux else "none",
                    "encoder": enc.group(1) if enc else "vit", "look": "random", "steps": int(steps.group(1)) if steps
                    else 1500, "source": path.name}
             continue
@@ -71,7 +73,7 @@ def main(argv=None) -> int:
         raise SystemExit("no probe results found in the inputs")
     seen, uniq = set(), []  # a kit run's JSON and its log are one run: keep it once
     for p in pts:
-        k = (p["camera"], p["encoder"], p["look"], p["scenes"], round(p["rmse"], 9))
+        k = (p["camera"], p["encoder"], p["look"], p["aux"], p["scenes"], round(p["rmse"], 9))
         if k not in seen:
             seen.add(k)
             uniq.append(p)
@@ -88,7 +90,7 @@ def main(argv=None) -> int:
              ("wrist", "cnn"): ("tab:green", "^", "wrist camera, CNN (inductive-bias control)"),
              ("exterior", "cnn"): ("tab:olive", "v", "exterior camera, CNN")}
     for key, (color, marker, label) in style.items():
-        sel = sorted((p for p in pts if (p["camera"], p["encoder"]) == key and p["look"] == "random"),
+        sel = sorted((p for p in pts if (p["camera"], p["encoder"]) == key and p["look"] == "random" and p["aux"] == "none"),
                      key=lambda p: p["scenes"])
         if sel:  # repeated runs of one setting: each a point, the line through their mean
             xs = sorted({p["scenes"] for p in sel})
@@ -99,6 +101,10 @@ def main(argv=None) -> int:
     if fixed:
         ax.scatter([p["scenes"] for p in fixed], [100 * p["rmse"] for p in fixed], marker="*", s=120,
                    color="tab:purple", zorder=3, label="wrist ViT, one fixed look for every scene (control)")
+    attend = [p for p in pts if p["aux"] == "attend"]
+    if attend:
+        ax.scatter([p["scenes"] for p in attend], [100 * p["rmse"] for p in attend], marker="D", s=70, color="tab:red",
+                   zorder=3, label="wrist ViT + attention told where every object is (--aux attend)")
     floor = 100 * sum(p["floor"] for p in pts) / len(pts)
     ax.axhline(floor, color="k", ls="--", lw=1, label=f"floor: each task's mean position ({floor:.1f} cm)")
     ax.set_xscale("log")
@@ -113,7 +119,7 @@ def main(argv=None) -> int:
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(a.out)
     for p in sorted(pts, key=lambda p: (p["camera"], p["encoder"], p["look"], p["scenes"])):
-        print(f"{p['camera']:8s} {p['encoder']:3s} {p['look']:6s} {p['scenes']:6d} scenes  {100 * p['rmse']:5.1f} cm "
+        print(f"{p['camera']:8s} {p['encoder']:3s} {p['look']:6s} {p['aux']:6s} {p['scenes']:6d} scenes  {100 * p['rmse']:5.1f} cm "
               f"(floor {100 * p['floor']:.1f}, {p['steps']} steps)  {p['source']}")
     print(f"-> {a.out}")
     return 0
