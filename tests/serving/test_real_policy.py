@@ -7,6 +7,7 @@ of the compile (the server passes a target's qpos through unchanged either way).
 
 from __future__ import annotations
 
+import os
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -140,11 +141,13 @@ def test_stock_droid_client_chunk_joint_velocity_10_steps(policy):
     np.testing.assert_array_equal(rep["actions"][:, 7], np.r_[want[:, 7], np.repeat(want[-1, 7], 10 - H)])
 
 
-def test_load_4_clients_x_250_requests_against_the_debug_policy(policy):
-    """The issue's load, against the real debug-model Policy: 4 openpi clients x 250 requests, none
+def test_load_4_clients_against_the_debug_policy(policy):
+    """The issue's load against the real debug-model Policy: 4 openpi clients, none of their requests
     lost or answered out of order (each client's replies equal its requests replayed alone), health
-    answered throughout, peak memory flat."""
-    n_clients, n_req = 4, 250
+    answered throughout, peak memory flat. CI sends 60 requests per client (the stub server's test
+    sends the full 250, tests/serving/test_server.py); CLOAK_LOAD_REQUESTS=250 runs the issue's 4 x
+    250 here (docs/benchmarks.md, "Policy server", records that run)."""
+    n_clients, n_req = 4, int(os.environ.get("CLOAK_LOAD_REQUESTS", "60"))
     reqs = {c: _requests(policy, 40 + c, 5) for c in range(n_clients)}  # 5 frames per client, cycled
     arms = {c: [reqs[c][0][ob.JOINTS] + np.r_[1e-3 * i, np.zeros(6)] for i in range(n_req)] for c in range(n_clients)}
     got = {c: [None] * n_req for c in range(n_clients)}
