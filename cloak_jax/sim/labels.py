@@ -1,6 +1,6 @@
 """Privileged labels of a scene's first frame: which object the prompt names, and where each object is.
 
-For perception probes and pre-training (`cloak_jax.train.vision`, `docs/sim/localize_probe.py`) on
+For perception probes and pre-training (`experiments/pretrain_vision.py`, `docs/sim/localize_probe.py`) on
 first frames rendered by `docs/sim/render_scenes.py`: the source robot at home, the nominal wrist
 camera, the trial's exterior camera. A *name code* is the one-hot task, colour and kind of an
 object (a perfect parse of the prompt: no language to learn); an object's *patch* is the row-major
