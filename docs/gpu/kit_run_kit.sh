@@ -242,13 +242,24 @@ bench_vision() {  # issue 22: pre-train the policy's ViT on the rendered scenes 
   # for `train.py --init-vision out/vision/<model>_wrist.npz` (e.g. KIT_RUNS="sim_cloak_iv sim_cloak --init-vision ...")
   local m=${KIT_VISION_MODEL:-sim}
   kit_scenes || return 1
-  [ -f "out/vision/${m}_wrist.npz" ] && { log "out/vision/${m}_wrist.npz present (warm machine): kept"; return 0; }
-  log "pretrain_vision --model $m ${KIT_VISION_ARGS:-}"
-  # shellcheck disable=SC2086
-  JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_VISION_S:-400}" "$PY" experiments/pretrain_vision.py --model "$m" \
-    --train-scenes $SCENE_FILES --held-out-scenes out/scenes/held.npz --out "out/vision/${m}_wrist.npz" \
-    --no-progress ${KIT_VISION_ARGS:-} 2>&1 | tail -22
-  cp "out/vision/${m}_wrist.npz.json" "$OUT/vision_${m}_wrist.json" 2>/dev/null
+  local data_pid=""
+  if [ "${KIT_VISION_DATA:-0}" = 1 ]; then  # the demonstrations (CPU) while the ViT trains (GPU)
+    log "bench_data in the background (log: data.log)"
+    bench_data > "$OUT/data.log" 2>&1 < /dev/null &
+    data_pid=$!
+  fi
+  if [ -f "out/vision/${m}_wrist.npz" ]; then log "out/vision/${m}_wrist.npz present (warm machine): kept"; else
+    log "pretrain_vision --model $m ${KIT_VISION_ARGS:-}"
+    # shellcheck disable=SC2086
+    JAX_PLATFORMS=$KIT_PLATFORM timeout "${KIT_VISION_S:-400}" "$PY" experiments/pretrain_vision.py --model "$m" \
+      --train-scenes $SCENE_FILES --held-out-scenes out/scenes/held.npz --out "out/vision/${m}_wrist.npz" \
+      --no-progress ${KIT_VISION_ARGS:-} 2>&1 | tail -22
+    cp "out/vision/${m}_wrist.npz.json" "$OUT/vision_${m}_wrist.json" 2>/dev/null
+  fi
+  if [ -n "$data_pid" ]; then
+    wait "$data_pid"; local rc=$?
+    log "background bench_data finished (rc $rc):"; tr '\r' '\n' < "$OUT/data.log" | grep -v "frame/s\]" | tail -12
+  fi
 }
 
 # KIT_RUNS: ';'-separated runs "name config [train.py args]", trained side by side, each in out/train/<name>
