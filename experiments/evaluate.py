@@ -218,10 +218,20 @@ def groups(jobs: list, batch: int) -> list[list]:
 def run_jobs(jobs: list[tuple[str, dict, bool]], spec: dict, out: Path, put) -> None:
     """Run (embodiment, trial, filmstrip?) jobs, `spec["batch"]` environments in lockstep at a
     time, `put(record)` after each group."""
+    cache: dict = {}
+    try:
+        _run_groups(jobs, spec, out, put, cache)
+    finally:  # a server's connections (RemotePolicy) end with the jobs, not with the process
+        for pool in cache.values():
+            for p in pool if isinstance(pool, list) else ():
+                if hasattr(p, "close"):
+                    p.close()
+
+
+def _run_groups(jobs: list, spec: dict, out: Path, put, cache: dict) -> None:
     from cloak_jax.sim.env import SimEnv
     from cloak_jax.sim.rollout import run_batch
 
-    cache: dict = {}
     for group in groups(jobs, spec["batch"]):
         name = group[0][0]
         emb = robots.load(name)
@@ -233,7 +243,7 @@ def run_jobs(jobs: list[tuple[str, dict, bool]], spec: dict, out: Path, put) -> 
         finally:
             for env in envs:
                 env.close()
-        for rec, (_, _, film) in zip(recs, group):  # (a server's connections close with the process)
+        for rec, (_, _, film) in zip(recs, group):
             rec["method"] = spec["method"]
             if film:
                 from cloak_jax.figures import sim as figure

@@ -131,7 +131,7 @@ class PolicyServer:
                              f"would overwrite it; give another --record DIR or empty it")
         self.metadata = actions.metadata(spec)
         self._metadata_bytes = wire.packb(self.metadata)
-        self.stats = {"connections": 0, "requests": 0, "errors": 0, "dropped": 0}  # counters (read any time)
+        self.stats = {"connections": 0, "closed": 0, "requests": 0, "errors": 0, "dropped": 0}  # counters (read any time)
         self._stats_lock = threading.Lock()  # the event loop and the worker both count
         self._ids = itertools.count()
         self._owner: _Connection | None = None  # whose episode the policy holds now (worker thread only)
@@ -251,6 +251,7 @@ class PolicyServer:
         except websockets.ConnectionClosed as e:
             logger.info("connection %d closed (%s)", conn.id, e)
         finally:
+            self._count("closed")
             logger.info("connection %d done after %d requests", conn.id, conn.n)
 
     def _refuse(self, message) -> _Failure | None:

@@ -273,3 +273,7 @@ def test_evaluate_server_runs_the_simulator_through_the_wire(stub_server, tmp_pa
     assert json.loads((out / "manifest.json").read_text())["server"]["target"] == "franka_umi"
     assert policy.n_calls == 3 and len(policy.resets) == 1  # 12 steps / 4 per chunk; one episode
     assert "wrist" in policy.calls[-1] and policy.calls[-1]["qpos"].shape == (policy.target.nq,)
+    deadline = time.monotonic() + 10  # the evaluation closed its connections (the server sees it shortly)
+    while server.stats["closed"] < server.stats["connections"] and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert server.stats["closed"] == server.stats["connections"] >= 2, server.stats
