@@ -40,7 +40,7 @@ CHECKPOINT_ITEMS = ("state", "data", "extra")  # the items of a <dir>/<step> che
 # (a run.json without the field ran so; resuming it needs the same value, not the new default).
 ADDED_FIELDS: dict[str, Any] = {"tokenizer": "byte", "image_augment": False, "norm_stats": None, "state_dropout": 0.0,
                                  "action_horizon": None, "delta_actions": False, "vit_posemb": None,
-                                 "init_vision": None}
+                                 "init_vision": None, "vision_lr_scale": 1.0}
 
 
 @dataclasses.dataclass(frozen=True)

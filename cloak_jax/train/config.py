@@ -58,6 +58,8 @@ class TrainConfig:
     #   from-scratch training: nearby patches get nearby codes); openpi's weights need learn
     init_weights: str | None = None  # openpi pi0.5 params dir (orbax) to start from; None: random init
     init_vision: str | None = None  # a pre-trained ViT (experiments/pretrain_vision.py's .npz) for Pi05.img
+    vision_lr_scale: float = 1.0  # the ViT's (Pi05.img) updates scaled by this after AdamW: 0 freezes it
+    #   (e.g. a pre-trained init_vision kept as trained), 1 trains it like every other parameter
     tokenizer: str = "byte"  # prompt tokenizer: "byte" (offline, random-init models) or a SentencePiece
     #   .model path; openpi's weights need PaliGemma's (gs://big_vision/paligemma_tokenizer.model)
     seed: int = 0  # root PRNG seed: init, per-step noise and augmentation keys
@@ -142,6 +144,9 @@ class TrainConfig:
             raise ValueError(f"init_weights = {self.init_weights!r} (openpi's pi0.5) has learned ViT position "
                              f"embeddings; vit_posemb = {self.vit_posemb!r} has none to load them into. Drop "
                              "--vit-posemb (or pass learn) to start from openpi's weights")
+        if not 0.0 <= self.vision_lr_scale <= 1.0:
+            raise ValueError(f"vision_lr_scale must be in [0, 1] (0 freezes the ViT, 1 trains it as the rest), "
+                             f"got {self.vision_lr_scale}")
         if self.init_vision and self.init_weights:
             raise ValueError(f"init_vision = {self.init_vision!r} and init_weights = {self.init_weights!r} both set "
                              "the ViT: give one (openpi's weights include theirs)")

@@ -76,15 +76,27 @@ def decays(path) -> bool:
     return not name.endswith(("bias", "scale", "norm"))
 
 
+def in_vision(path) -> bool:
+    """Whether the parameter at `path` (a pytree key path of the model's params) is the ViT's (`Pi05.img`)."""
+    k = path[0] if path else None
+    return str(getattr(k, "key", getattr(k, "name", k))) == "img"
+
+
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
     """Global-norm clipping, then AdamW (decoupled weight decay on weight matrices and
-    embeddings only: `decays`)."""
+    embeddings only: `decays`); the ViT's updates then scaled by `config.vision_lr_scale` (0: frozen;
+    its gradients still count in the clipping norm). At the default 1 the chain (and its state) is
+    the plain one, so earlier runs resume unchanged."""
     decay_mask = lambda params: jax.tree_util.tree_map_with_path(lambda p, _: decays(p), params)  # noqa: E731
-    return optax.chain(
-        optax.clip_by_global_norm(config.clip_grad_norm),
-        optax.adamw(lr_schedule(config), b1=config.b1, b2=config.b2, weight_decay=config.weight_decay,
-                    mask=decay_mask),
-    )
+    parts = [optax.clip_by_global_norm(config.clip_grad_norm),
+             optax.adamw(lr_schedule(config), b1=config.b1, b2=config.b2, weight_decay=config.weight_decay,
+                         mask=decay_mask)]
+    if config.vision_lr_scale != 1.0:
+        labels = lambda params: jax.tree_util.tree_map_with_path(  # noqa: E731
+            lambda p, _: "vision" if in_vision(p) else "rest", params)
+        parts.append(optax.multi_transform({"vision": optax.scale(config.vision_lr_scale),
+                                            "rest": optax.identity()}, labels))
+    return optax.chain(*parts)
 
 
 def init_state(config: TrainConfig, model_config: ModelConfig, tx: optax.GradientTransformation):

@@ -350,6 +350,9 @@ bench_pack() {  # what comes back: <= 8 files of <= 16 MiB (log.txt is the 1st)
     [ -d "out/eval/$dir/filmstrips" ] && cp -r "out/eval/$dir/filmstrips" "/tmp/pack/filmstrips_$dir"
   done
   tar -czf "$OUT/logs.tgz" -C /tmp/pack .
+  if [ "${KIT_PACK_VISION:-0}" = 1 ]; then  # the pre-trained ViT(s) too (the sim's 6 x 192: ~11 MB, under 16 MiB)
+    local f; for f in out/vision/*_wrist.npz; do [ -f "$f" ] && cp "$f" "$OUT/"; done
+  fi
   if [ -n "${KIT_EXPORT:-}" ]; then  # evaluation weights: run.json + bf16 shards, one tar per run, split
     for name in ${KIT_EXPORT_RUNS:-$(run_names)}; do
       JAX_PLATFORMS=cpu "$PY" experiments/export_weights.py --run "out/train/$name" --out "out/export/$name" || continue

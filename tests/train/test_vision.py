@@ -76,3 +76,38 @@ def test_pretrain_then_init_vision_loads_it_into_a_fresh_run(tmp_path):
         load_vit(get_config("tiny").create(jax.random.key(0)).img, path)
     with pytest.raises(ValueError, match="give one"):
         TrainConfig(variant="cloak", model="pi05", init_vision=str(path), init_weights="x")
+
+
+def test_vision_lr_scale_scales_only_the_vit_updates():
+    """`vision_lr_scale`: the ViT's (`Pi05.img`) AdamW updates times the scale (0: frozen), every
+    other parameter's update exactly the plain optimizer's; out of [0, 1] is refused."""
+    import jax
+    from flax import nnx
+
+    from cloak_jax.train import TrainConfig
+    from cloak_jax.train.step import in_vision, make_optimizer
+
+    mc = TrainConfig(model="debug").model_config()
+    params = nnx.state(mc.create(jax.random.key(0)), nnx.Param)
+    leaves = jax.tree.leaves(params)
+    keys = jax.random.split(jax.random.key(1), len(leaves))
+    grads = jax.tree.unflatten(jax.tree.structure(params), [jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)])
+
+    def updates(scale):
+        tx = make_optimizer(TrainConfig(model="debug", vision_lr_scale=scale))
+        u, _ = tx.update(grads, tx.init(params), params)
+        return jax.tree_util.tree_flatten_with_path(u)[0]
+
+    plain, frozen, half = updates(1.0), updates(0.0), updates(0.5)
+    n_vit = 0
+    for (path, p), (_, f), (_, h) in zip(plain, frozen, half):
+        if in_vision(path):
+            n_vit += 1
+            assert np.all(np.asarray(f) == 0), path
+            np.testing.assert_allclose(np.asarray(h), 0.5 * np.asarray(p), rtol=1e-6, atol=1e-9, err_msg=str(path))
+        else:
+            np.testing.assert_array_equal(np.asarray(f), np.asarray(p), err_msg=str(path))
+    assert 0 < n_vit < len(plain)  # both kinds present: the labels found the ViT and only it
+    assert any(np.any(np.asarray(p) != 0) for path, p in plain if in_vision(path))
+    with pytest.raises(ValueError, match="vision_lr_scale must be in"):
+        TrainConfig(vision_lr_scale=1.5)
