@@ -83,13 +83,17 @@ def to_input(images: np.ndarray) -> Float[Array, "b h w 3"]:
 
 def pretrain(model_config, images: np.ndarray, labels: dict, held_images: np.ndarray, held_labels: dict, *,
              steps: int, batch_size: int = 64, learning_rate: float = 1e-3, attend_weight: float = 1.0,
-             seed: int = 0, evals: int = 5, progress: bool = True) -> tuple[nnx.Module, LocateHead, list[dict]]:
+             seed: int = 0, evals: int = 5, progress: bool = True, vit: nnx.Module | None = None,
+             freeze_vit: bool = False) -> tuple[nnx.Module, LocateHead, list[dict]]:
     """Train `Pi05.img`'s ViT (model_config's, same dtype) + a `LocateHead` on rendered first frames.
 
     images [n, 224, 224, 3] uint8 with `cloak_jax.sim.labels.scene_labels` labels; held_*: unseen
     scenes, scored `evals` times (held-out RMSE of the prompt's object's (x, y) in metres, and the
     share of scenes whose target query attends to the target's patch or a neighbour). AdamW with
-    cosine decay; explicit seed (init and batch order). Returns (vit, head, history)."""
+    cosine decay; explicit seed (init and batch order). Returns (vit, head, history).
+
+    vit: start from this ViT (e.g. a trained policy's `Pi05.img`) instead of a fresh one;
+    freeze_vit: train the head alone on its tokens, computed once (a probe of what the ViT encodes)."""
     import optax
     from tqdm import tqdm
 
@@ -98,27 +102,36 @@ def pretrain(model_config, images: np.ndarray, labels: dict, held_images: np.nda
     if steps < 1 or batch_size < 1 or len(images) < 1:
         raise ValueError(f"pretrain: steps {steps}, batch_size {batch_size}, {len(images)} scenes: all must be >= 1")
     rngs = nnx.Rngs(seed)
-    vit = ViT(model_config.vit, model_config.llm.width, dtype=model_config.dtype, remat=False, rngs=rngs)
+    if vit is None:
+        vit = ViT(model_config.vit, model_config.llm.width, dtype=model_config.dtype, remat=False, rngs=rngs)
     head = LocateHead(model_config.llm.width, labels["code"].shape[1], rngs=rngs)
     mu, sd = labels["xy"].mean(0), labels["xy"].std(0) + 1e-6
-    both = nnx.List([vit, head])
-    opt = nnx.Optimizer(both, optax.adamw(optax.cosine_decay_schedule(learning_rate, steps)), wrt=nnx.Param)
+    if freeze_vit:  # the inputs become the ViT's tokens, once; only the head trains
+        encode = nnx.jit(lambda v, x: v(to_input(x), None).astype(jnp.float16))
+        images, held_images = ([np.concatenate([np.asarray(encode(vit, jnp.asarray(im[i:i + 32])))
+                                                for i in range(0, len(im), 32)]) for im in (images, held_images)])
+    trainable = nnx.List([head] if freeze_vit else [vit, head])
+    opt = nnx.Optimizer(trainable, optax.adamw(optax.cosine_decay_schedule(learning_rate, steps)), wrt=nnx.Param)
+
+    def tokens(b, x):
+        return x.astype(jnp.float32) if freeze_vit else b[0](to_input(x), None)
 
     @nnx.jit
-    def step(both, opt, img, code, y, ocode, opatch):
+    def step(b, opt, x, code, y, ocode, opatch):
         def loss_fn(b):
-            return locate_loss(b[1], b[0](img, None), code, y, ocode, opatch, attend_weight)
-        loss, g = nnx.value_and_grad(loss_fn)(both)
-        opt.update(both, g)
+            return locate_loss(b[-1], tokens(b, x), code, y, ocode, opatch, attend_weight)
+        loss, g = nnx.value_and_grad(loss_fn)(b)
+        opt.update(b, g)
         return loss
 
     @nnx.jit
-    def predict(both, img, code):
-        tok = both[0](img, None)
-        return both[1](tok, code), jnp.argmax(both[1].logits(tok, code), -1)
+    def predict(b, x, code):
+        tok = tokens(b, x)
+        return b[-1](tok, code), jnp.argmax(b[-1].logits(tok, code), -1)
 
     def score(imgs, lab):
-        outs = [predict(both, to_input(imgs[i:i + 64]), jnp.asarray(lab["code"][i:i + 64])) for i in range(0, len(imgs), 64)]
+        outs = [predict(trainable, jnp.asarray(imgs[i:i + 64]), jnp.asarray(lab["code"][i:i + 64]))
+                for i in range(0, len(imgs), 64)]
         xy = np.concatenate([np.asarray(o[0]) for o in outs]) * sd + mu
         look = np.concatenate([np.asarray(o[1]) for o in outs])
         return (float(np.sqrt(np.mean(np.sum((xy - lab["xy"]) ** 2, -1)))),
@@ -128,7 +141,7 @@ def pretrain(model_config, images: np.ndarray, labels: dict, held_images: np.nda
     hist: list[dict] = []
     for s in tqdm(range(1, steps + 1), desc="pretrain vision", disable=not progress):
         i = rs.integers(0, len(images), batch_size)
-        loss = step(both, opt, to_input(images[i]), jnp.asarray(labels["code"][i]), jnp.asarray((labels["xy"][i] - mu) / sd),
+        loss = step(trainable, opt, jnp.asarray(images[i]), jnp.asarray(labels["code"][i]), jnp.asarray((labels["xy"][i] - mu) / sd),
                     jnp.asarray(labels["object_codes"][i]), jnp.asarray(labels["object_patch"][i]))
         if s % max(steps // max(evals, 1), 1) == 0 or s == steps:
             rmse, hit = score(held_images, held_labels)

@@ -111,3 +111,32 @@ def test_vision_lr_scale_scales_only_the_vit_updates():
     assert any(np.any(np.asarray(p) != 0) for path, p in plain if in_vision(path))
     with pytest.raises(ValueError, match="vision_lr_scale must be in"):
         TrainConfig(vision_lr_scale=1.5)
+
+
+def test_pretrain_with_a_frozen_vit_trains_the_head_alone():
+    """`pretrain(vit=..., freeze_vit=True)`: the given ViT's params come back unchanged (the probe of a
+    trained policy's encoder, docs/sim/probe_policy_vit.py), while without freezing they move."""
+    import jax
+    from flax import nnx
+
+    from cloak_jax.model import get_config
+    from cloak_jax.train.vision import pretrain
+
+    rs = np.random.default_rng(1)
+    ts = [trials.make_trial(t, trials.DATA_SEED_BASE + 7, i) for i in range(2) for t in TASKS]
+    colors, kinds = labels.vocab(ts)
+    lab = labels.scene_labels(ts, "wrist", colors, kinds, list(TASKS))
+    imgs = rs.integers(0, 256, (len(ts), 224, 224, 3), dtype=np.uint8)
+    mc = get_config("debug")
+
+    def flat(m):
+        return {k: np.asarray(v.get_value()) for k, v in nnx.to_flat_state(nnx.state(m, nnx.Param))}
+
+    for freeze in (True, False):
+        vit = mc.create(jax.random.key(3)).img
+        before = flat(vit)
+        got, head, hist = pretrain(mc, imgs, lab, imgs[:4], {k: v[:4] for k, v in lab.items()}, steps=4, batch_size=4,
+                                   evals=1, progress=False, vit=vit, freeze_vit=freeze)
+        assert got is vit and np.isfinite(hist[-1]["loss"])
+        moved = [k for k, v in flat(vit).items() if not np.array_equal(v, before[k])]
+        assert (moved == []) if freeze else len(moved) > 0, (freeze, moved[:3])
