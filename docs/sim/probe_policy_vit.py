@@ -46,6 +46,7 @@ def main(argv=None) -> list[dict]:
     if not a.run and not a.random:
         raise SystemExit("nothing to probe: give --run DIR and/or --random MODEL")
 
+    import cloak_jax  # noqa: F401  (its XLA flags before jax starts)
     import jax
     from flax import nnx
     from pretrain_vision import read_scenes
