@@ -64,7 +64,7 @@ def main(argv=None) -> dict:
     import dataclasses
 
     from cloak_jax.model import get_config as get_model_config
-    from cloak_jax.sim.labels import scene_labels, vocab
+    from cloak_jax.sim.labels import scene_labels, task_mean_rmse, vocab
     from cloak_jax.sim.tasks import TASKS
     from cloak_jax.train.vision import pretrain, save_vit
 
@@ -83,8 +83,7 @@ def main(argv=None) -> dict:
     colors, kinds = vocab(tr + te)
     lab_tr = scene_labels(tr, a.camera, colors, kinds, list(TASKS))
     lab_te = scene_labels(te, a.camera, colors, kinds, list(TASKS))
-    floor = float(np.sqrt(np.mean(np.sum(
-        (np.stack([lab_tr["xy"][lab_tr["task"] == k].mean(0) for k in lab_te["task"]]) - lab_te["xy"]) ** 2, -1))))
+    floor = task_mean_rmse(lab_tr, lab_te)
     t0 = time.perf_counter()
     vit, _, hist = pretrain(mc, tr_img, lab_tr, te_img, lab_te, steps=a.steps, batch_size=a.batch_size,
                             learning_rate=a.learning_rate, attend_weight=a.attend_weight, seed=a.seed,

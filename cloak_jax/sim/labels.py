@@ -111,5 +111,12 @@ def scene_labels(trials: list[dict], camera: str, colors: list[str], kinds: list
             "object_patch": np.stack(where).astype(np.int32)}
 
 
+def task_mean_rmse(train: dict, held: dict) -> float:
+    """The floor of a localization score: RMSE (m) of predicting each held-out scene's named object
+    at its task's mean position over the training scenes (`scene_labels` dicts)."""
+    mean = np.stack([train["xy"][train["task"] == k].mean(0) for k in held["task"]])
+    return float(np.sqrt(np.mean(np.sum((mean - held["xy"]) ** 2, -1))))
+
+
 __all__ = ["camera_for", "home_wrist_camera", "name_code", "object_codes", "object_points", "patch_of",
-           "scene_labels", "target_xy", "vocab"]
+           "scene_labels", "target_xy", "task_mean_rmse", "vocab"]

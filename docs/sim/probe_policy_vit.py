@@ -23,7 +23,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
@@ -53,7 +52,7 @@ def main(argv=None) -> list[dict]:
 
     from cloak_jax.model import get_config
     from cloak_jax.runs import load_checkpoint, read_run
-    from cloak_jax.sim.labels import scene_labels, vocab
+    from cloak_jax.sim.labels import scene_labels, task_mean_rmse, vocab
     from cloak_jax.sim.tasks import TASKS
     from cloak_jax.train.vision import pretrain
 
@@ -64,8 +63,7 @@ def main(argv=None) -> list[dict]:
     colors, kinds = vocab(tr + te)
     lab_tr = scene_labels(tr, "wrist", colors, kinds, list(TASKS))
     lab_te = scene_labels(te, "wrist", colors, kinds, list(TASKS))
-    floor = float(np.sqrt(np.mean(np.sum(
-        (np.stack([lab_tr["xy"][lab_tr["task"] == k].mean(0) for k in lab_te["task"]]) - lab_te["xy"]) ** 2, -1))))
+    floor = task_mean_rmse(lab_tr, lab_te)
 
     encoders = []
     for run in a.run:

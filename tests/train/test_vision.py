@@ -140,3 +140,10 @@ def test_pretrain_with_a_frozen_vit_trains_the_head_alone():
         assert got is vit and np.isfinite(hist[-1]["loss"])
         moved = [k for k, v in flat(vit).items() if not np.array_equal(v, before[k])]
         assert (moved == []) if freeze else len(moved) > 0, (freeze, moved[:3])
+
+
+def test_task_mean_rmse_is_the_per_task_mean_predictor():
+    """The localization floor: each held-out scene predicted at its task's training mean (analytic case)."""
+    train = {"xy": np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 4.0]]), "task": np.array([0, 0, 1])}
+    held = {"xy": np.array([[1.0, 3.0], [0.0, 1.0]]), "task": np.array([0, 1])}  # errors 3 and 3
+    assert labels.task_mean_rmse(train, held) == pytest.approx(3.0)
