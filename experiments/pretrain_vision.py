@@ -7,7 +7,11 @@
         --held-out-scenes out/scenes/held.npz --steps 3000 --out out/vision/sim_wrist.npz
     python experiments/train.py --config sim_cloak --init-vision out/vision/sim_wrist.npz
 
-The objective (`cloak_jax.train.vision`): every object's name-code query attends to the patch its
+With --backbone the backbone is pre-trained too, to ground the trials' own prompts
+(`cloak_jax.train.grounding`: the prompt's pooled backbone output regresses the named object's and
+the container's position and classifies its wrist patch), and --out holds both.
+
+The ViT's objective (`cloak_jax.train.vision`): every object's name-code query attends to the patch its
 centre projects to, and the prompt's object's (x, y) is regressed from its pooled token, with the
 simulator's privileged layout as labels (`cloak_jax.sim.labels`). The wrist camera by default: the
 one Cloak masks, and whose ViT the policy shares with the exterior camera. Writes the ViT's params
@@ -30,15 +34,16 @@ import cloak_jax  # noqa: E402,F401  (its XLA flags before jax starts)
 import numpy as np  # noqa: E402
 
 
-def read_scenes(paths: list[str], camera: str) -> tuple[list[dict], np.ndarray]:
-    trials, images = [], []
+def read_scenes(paths: list[str], cameras: tuple[str, ...]) -> tuple[list[dict], dict[str, np.ndarray]]:
+    trials, images = [], {c: [] for c in cameras}
     for p in paths:
         if not Path(p).is_file():
             raise SystemExit(f"{p}: no such scenes file (docs/sim/render_scenes.py writes them)")
         with np.load(p) as z:
             trials += json.loads(str(z["trials"]))
-            images.append(z[camera])
-    return trials, np.concatenate(images)
+            for c in cameras:
+                images[c].append(z[c])
+    return trials, {c: np.concatenate(v) for c, v in images.items()}
 
 
 def main(argv=None) -> dict:
@@ -48,7 +53,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--held-out-scenes", required=True, help="render_scenes.py output of unseen scenes (scored)")
     ap.add_argument("--train-limit", type=int, default=0, help="only the first N training scenes (0: all)")
     ap.add_argument("--vit-posemb", default=None, choices=["learn", "sincos2d"], help="as the run's --vit-posemb")
-    ap.add_argument("--camera", default="wrist", choices=["wrist", "exterior"])
+    ap.add_argument("--camera", default="wrist", choices=["wrist", "exterior"], help="the ViT's camera (without --backbone)")
+    ap.add_argument("--backbone", action="store_true", help="also pre-train the backbone to ground the prompt's text "
+                    "(cloak_jax.train.grounding: both cameras, the trials' own prompts); --out then holds ViT + backbone")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--learning-rate", type=float, default=1e-3)
@@ -60,6 +67,9 @@ def main(argv=None) -> dict:
     a = ap.parse_args(argv)
     if a.steps < 1 or a.batch_size < 1 or a.train_limit < 0:
         raise SystemExit("--steps and --batch-size must be >= 1, --train-limit >= 0")
+    if a.backbone and (a.attend_weight != 1.0 or a.camera != "wrist"):
+        raise SystemExit("--backbone trains on both cameras with the attention term at weight 1: drop --camera / "
+                         "--attend-weight")
 
     import dataclasses
 
@@ -74,27 +84,37 @@ def main(argv=None) -> dict:
         raise SystemExit(f"--model {a.model}: {e}") from None
     if a.vit_posemb:  # as the run's --vit-posemb (the weights must fit its ViT)
         mc = dataclasses.replace(mc, vit=dataclasses.replace(mc.vit, posemb=a.vit_posemb))
-    tr, tr_img = read_scenes(a.train_scenes, a.camera)
-    te, te_img = read_scenes([a.held_out_scenes], a.camera)
+    cams = ("wrist", "exterior") if a.backbone else (a.camera,)
+    tr, tr_img = read_scenes(a.train_scenes, cams)
+    te, te_img = read_scenes([a.held_out_scenes], cams)
     if a.train_limit:
-        tr, tr_img = tr[: a.train_limit], tr_img[: a.train_limit]
+        tr, tr_img = tr[: a.train_limit], {c: v[: a.train_limit] for c, v in tr_img.items()}
     if {t["id"] + str(t["seed"]) for t in tr} & {t["id"] + str(t["seed"]) for t in te}:
         raise SystemExit("the held-out scenes overlap the training scenes: render them from another --seed")
     colors, kinds = vocab(tr + te)
-    lab_tr = scene_labels(tr, a.camera, colors, kinds, list(TASKS))
-    lab_te = scene_labels(te, a.camera, colors, kinds, list(TASKS))
-    floor = task_mean_rmse(lab_tr, lab_te)
+    lab_tr = {c: scene_labels(tr, c, colors, kinds, list(TASKS)) for c in cams}
+    lab_te = {c: scene_labels(te, c, colors, kinds, list(TASKS)) for c in cams}
+    floor = task_mean_rmse(lab_tr[cams[0]], lab_te[cams[0]])
     t0 = time.perf_counter()
-    vit, _, hist = pretrain(mc, tr_img, lab_tr, te_img, lab_te, steps=a.steps, batch_size=a.batch_size,
-                            learning_rate=a.learning_rate, attend_weight=a.attend_weight, seed=a.seed,
-                            progress=not a.no_progress)
-    summary = {"model": a.model, "vit_posemb": mc.vit.posemb, "camera": a.camera, "train_scenes": len(tr), "held_out_scenes": len(te),
+    if a.backbone:
+        from cloak_jax.train.grounding import pretrain_vlm
+        from cloak_jax.train.vision import save_vlm
+
+        model, hist = pretrain_vlm(mc, tr_img, [t["prompt"] for t in tr], lab_tr, te_img, [t["prompt"] for t in te],
+                                   lab_te, steps=a.steps, batch_size=a.batch_size, learning_rate=a.learning_rate,
+                                   seed=a.seed, progress=not a.no_progress)
+    else:
+        vit, _, hist = pretrain(mc, tr_img[a.camera], lab_tr[a.camera], te_img[a.camera], lab_te[a.camera], steps=a.steps,
+                                batch_size=a.batch_size, learning_rate=a.learning_rate, attend_weight=a.attend_weight,
+                                seed=a.seed, progress=not a.no_progress)
+    summary = {"model": a.model, "vit_posemb": mc.vit.posemb, "camera": "+".join(cams), "backbone": a.backbone,
+               "train_scenes": len(tr), "held_out_scenes": len(te),
                "steps": a.steps, "batch_size": a.batch_size, "learning_rate": a.learning_rate,
                "attend_weight": a.attend_weight, "seed": a.seed, "held_out_task_mean_rmse_m": floor,
                "held_out_rmse_m": hist[-1]["held_out_rmse_m"], "held_out_hit_rate": hist[-1]["held_out_hit_rate"],
                "wall_s": round(time.perf_counter() - t0, 1), "vocab": {"colors": colors, "kinds": kinds},
                "history": hist}
-    out = save_vit(vit, a.out, summary)
+    out = save_vlm(model, a.out, summary) if a.backbone else save_vit(vit, a.out, summary)
     Path(str(out) + ".json").write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps({k: v for k, v in summary.items() if k not in ("history", "vocab")}, indent=1))
     print(f"-> {out} (train.py --init-vision {out})")

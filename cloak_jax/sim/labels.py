@@ -20,6 +20,13 @@ def target_xy(trial: dict) -> np.ndarray:
     return np.asarray(trial["towel"]["pos"][:2] if trial["task"] == "fold" else trial["objects"][0]["pos"][:2])
 
 
+def container_xy(trial: dict) -> tuple[np.ndarray, bool]:
+    """([2] the table position of the prompt's second noun (the container: pick and place's, remove's,
+    move's reference), present); fold has none."""
+    c = trial.get("container")
+    return (np.asarray(c["pos"][:2], np.float32), True) if c else (np.zeros(2, np.float32), False)
+
+
 def name_code(trial: dict, colors: list[str], kinds: list[str], tasks: list[str]) -> np.ndarray:
     """One-hot task, colour and kind of the prompt's object (the towel: its task only)."""
     v = np.zeros(len(tasks) + len(colors) + len(kinds), np.float32)
@@ -98,7 +105,8 @@ def patch_of(xyz: np.ndarray, T: np.ndarray, K: np.ndarray, grid: int = 16, patc
 def scene_labels(trials: list[dict], camera: str, colors: list[str], kinds: list[str], tasks: list[str],
                  m: int = 6) -> dict[str, np.ndarray]:
     """Per scene: "code" [n, c] the prompt's name code, "xy" [n, 2] its table position, "task" [n],
-    "object_codes" [n, m, c] and "object_patch" [n, m] (-1: absent or out of frame)."""
+    "object_codes" [n, m, c], "object_patch" [n, m] (-1: absent or out of frame), "container_xy"
+    [n, 2] and "has_container" [n] (`container_xy`)."""
     wrist = home_wrist_camera() if camera == "wrist" else None
     where = []
     for t in trials:
@@ -108,7 +116,9 @@ def scene_labels(trials: list[dict], camera: str, colors: list[str], kinds: list
             "xy": np.stack([target_xy(t) for t in trials]).astype(np.float32),
             "task": np.array([tasks.index(t["task"]) for t in trials]),
             "object_codes": np.stack([object_codes(t, colors, kinds, tasks, m) for t in trials]),
-            "object_patch": np.stack(where).astype(np.int32)}
+            "object_patch": np.stack(where).astype(np.int32),
+            "container_xy": np.stack([container_xy(t)[0] for t in trials]),
+            "has_container": np.array([container_xy(t)[1] for t in trials])}
 
 
 def task_mean_rmse(train: dict, held: dict) -> float:
@@ -118,5 +128,5 @@ def task_mean_rmse(train: dict, held: dict) -> float:
     return float(np.sqrt(np.mean(np.sum((mean - held["xy"]) ** 2, -1))))
 
 
-__all__ = ["camera_for", "home_wrist_camera", "name_code", "object_codes", "object_points", "patch_of",
+__all__ = ["camera_for", "container_xy", "home_wrist_camera", "name_code", "object_codes", "object_points", "patch_of",
            "scene_labels", "target_xy", "task_mean_rmse", "vocab"]

@@ -57,7 +57,8 @@ class TrainConfig:
     vit_posemb: str | None = None  # override the ViT's position embeddings: learn | sincos2d (fixed, for
     #   from-scratch training: nearby patches get nearby codes); openpi's weights need learn
     init_weights: str | None = None  # openpi pi0.5 params dir (orbax) to start from; None: random init
-    init_vision: str | None = None  # a pre-trained ViT (experiments/pretrain_vision.py's .npz) for Pi05.img
+    init_vision: str | None = None  # experiments/pretrain_vision.py's .npz: its ViT into Pi05.img and, from
+    #   a --backbone file, its backbone (expert 0) into Pi05.llm; the action expert keeps its init
     vision_lr_scale: float = 1.0  # the ViT's (Pi05.img) updates scaled by this after AdamW: 0 freezes it
     #   (e.g. a pre-trained init_vision kept as trained), 1 trains it like every other parameter
     tokenizer: str = "byte"  # prompt tokenizer: "byte" (offline, random-init models) or a SentencePiece

@@ -107,10 +107,10 @@ def init_state(config: TrainConfig, model_config: ModelConfig, tx: optax.Gradien
         from cloak_jax.model import load_openpi_params, restore_openpi_params
 
         load_openpi_params(model, restore_openpi_params(config.init_weights, dtype=np.float32))
-    if config.init_vision:  # the simulator's stand-in for a pre-trained encoder (cloak_jax.train.vision)
-        from cloak_jax.train.vision import load_vit
+    if config.init_vision:  # the simulator's stand-in for a pre-trained VLM (cloak_jax.train.vision / .grounding)
+        from cloak_jax.train.vision import load_pretrained
 
-        load_vit(model.img, config.init_vision)
+        load_pretrained(model, config.init_vision)
     graphdef, params = nnx.split(model, nnx.Param)
     ema = jax.tree.map(jnp.copy, params) if config.ema_decay is not None else None  # own buffers: donated
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), ema=ema,

@@ -28,7 +28,8 @@ import numpy as np
 from flax import nnx
 from jaxtyping import Array, Float, Int
 
-VISION_FORMAT = 1  # save_vit's file layout
+VISION_FORMAT = 1  # save_vit's file layout (the ViT)
+VLM_FORMAT = 2  # save_vlm's (the ViT and the backbone)
 
 
 class LocateHead(nnx.Module):
@@ -151,47 +152,97 @@ def pretrain(model_config, images: np.ndarray, labels: dict, held_images: np.nda
     return vit, head, hist
 
 
-def save_vit(vit: nnx.Module, path: str | Path, meta: dict) -> Path:
-    """The ViT's params as one .npz (keys: param paths) + `meta` (model, ViT config, results) as JSON inside."""
-    flat = {"/".join(map(str, k)): np.asarray(v.get_value()) for k, v in nnx.to_flat_state(nnx.state(vit, nnx.Param))}
+def _flat(module: nnx.Module) -> dict[str, nnx.Variable]:
+    return {"/".join(map(str, k)): v for k, v in nnx.to_flat_state(nnx.state(module, nnx.Param))}
+
+
+def backbone_params(llm: nnx.Module) -> dict[str, nnx.Variable]:
+    """A `Gemma`'s backbone (expert 0) params by path: the token embedding, `layers0`, `final_norm`;
+    not the action expert's (`layers1`, `final_norm1_*`)."""
+    return {k: v for k, v in _flat(llm).items() if not k.startswith(("layers1", "final_norm1"))}
+
+
+def _write(path: str | Path, meta: dict, flat: dict[str, np.ndarray]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".part.npz")
-    np.savez(tmp, __meta__=json.dumps({"format": VISION_FORMAT, **meta}), **flat)
+    np.savez(tmp, __meta__=json.dumps(meta), **flat)
     tmp.replace(path)
     return path
 
 
-def read_vit(path: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
-    """(meta, {param path: array}) of a `save_vit` file."""
+def save_vit(vit: nnx.Module, path: str | Path, meta: dict) -> Path:
+    """The ViT's params as one .npz (keys: param paths) + `meta` (model, ViT config, results) as JSON inside."""
+    return _write(path, {"format": VISION_FORMAT, **meta}, {k: np.asarray(v.get_value()) for k, v in _flat(vit).items()})
+
+
+def save_vlm(model: nnx.Module, path: str | Path, meta: dict) -> Path:
+    """A `Pi05`'s ViT and backbone (`backbone_params`) as one .npz (keys "img/<path>", "llm/<path>") +
+    `meta`; `load_pretrained` (i.e. `--init-vision`) puts both into a run's model."""
+    flat = {f"img/{k}": np.asarray(v.get_value()) for k, v in _flat(model.img).items()}
+    flat |= {f"llm/{k}": np.asarray(v.get_value()) for k, v in backbone_params(model.llm).items()}
+    return _write(path, {"format": VLM_FORMAT, **meta}, flat)
+
+
+def read_pretrained(path: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """(meta, {key: array}) of a `save_vit` or `save_vlm` file."""
     if not Path(path).is_file():
         raise FileNotFoundError(f"{path}: no pre-trained vision weights there (experiments/pretrain_vision.py --out "
                                 f"writes them)")
     with np.load(path) as z:
         meta = json.loads(str(z["__meta__"]))
         params = {k: z[k] for k in z.files if k != "__meta__"}
-    if meta.get("format") != VISION_FORMAT:
-        raise ValueError(f"{path}: vision weights of format {meta.get('format')}, this code reads {VISION_FORMAT}: "
-                         f"re-run experiments/pretrain_vision.py")
+    if meta.get("format") not in (VISION_FORMAT, VLM_FORMAT):
+        raise ValueError(f"{path}: vision weights of format {meta.get('format')}, this code reads {VISION_FORMAT} "
+                         f"(ViT) and {VLM_FORMAT} (ViT + backbone): re-run experiments/pretrain_vision.py")
     return meta, params
 
 
-def load_vit(vit: nnx.Module, path: str | Path) -> dict:
-    """Put a `save_vit` file's params into `vit` (a `Pi05.img` of the same ViT config); returns its meta.
-    Every param must be there with its shape: a file of another model is refused, naming the mismatch."""
-    meta, saved = read_vit(path)
-    ours = {"/".join(map(str, k)): v for k, v in nnx.to_flat_state(nnx.state(vit, nnx.Param))}
+def _check(ours: dict[str, nnx.Variable], saved: dict[str, np.ndarray], path, meta: dict, what: str) -> None:
+    """Raise unless `saved` has exactly `ours`' keys with their shapes (so nothing is written on a mismatch)."""
     missing, extra = sorted(set(ours) - set(saved)), sorted(set(saved) - set(ours))
     bad = [(k, saved[k].shape, ours[k].get_value().shape) for k in sorted(set(ours) & set(saved))
            if tuple(saved[k].shape) != tuple(ours[k].get_value().shape)]
-    if missing or extra or bad:  # nothing written
-        raise ValueError(f"{path} does not fit this model's ViT (pre-trained for model {meta.get('model')!r}): "
+    if missing or extra or bad:
+        raise ValueError(f"{path} does not fit this model's {what} (pre-trained for model {meta.get('model')!r}): "
                          f"missing {missing[:4]}, unexpected {extra[:4]}, other shapes {bad[:3]}; pre-train "
                          f"with the run's --model")
+
+
+def _set(ours: dict[str, nnx.Variable], saved: dict[str, np.ndarray]) -> None:
     for k, v in ours.items():
         v.set_value(jnp.asarray(saved[k], v.get_value().dtype))
+
+
+def _part(saved: dict[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
+    return {k[len(prefix):]: v for k, v in saved.items() if k.startswith(prefix)}
+
+
+def load_vit(vit: nnx.Module, path: str | Path) -> dict:
+    """Put a `save_vit` file's params (or a `save_vlm` file's ViT) into `vit` (a `Pi05.img` of the same ViT
+    config); returns its meta. Every param must be there with its shape: a file of another model is
+    refused, naming the mismatch."""
+    meta, saved = read_pretrained(path)
+    ours, theirs = _flat(vit), saved if meta["format"] == VISION_FORMAT else _part(saved, "img/")
+    _check(ours, theirs, path, meta, "ViT")
+    _set(ours, theirs)
     return meta
 
 
-__all__ = ["LocateHead", "VISION_FORMAT", "attend_ce", "load_vit", "locate_loss", "near_rate", "pretrain", "read_vit", "save_vit",
-           "to_input"]
+def load_pretrained(model: nnx.Module, path: str | Path) -> dict:
+    """Put a pre-trained file into a `Pi05`: the ViT (both formats) and, from a `save_vlm` file, the
+    backbone too (the action expert keeps its init). Returns the file's meta, with "loaded": the parts."""
+    meta, saved = read_pretrained(path)
+    vlm = meta["format"] == VLM_FORMAT
+    parts = [(_flat(model.img), _part(saved, "img/") if vlm else saved, "ViT")]
+    if vlm:
+        parts.append((backbone_params(model.llm), _part(saved, "llm/"), "backbone"))
+    for ours, theirs, what in parts:  # all checked before anything is written
+        _check(ours, theirs, path, meta, what)
+    for ours, theirs, _ in parts:
+        _set(ours, theirs)
+    return {**meta, "loaded": ["ViT", "backbone"] if vlm else ["ViT"]}
+
+
+__all__ = ["LocateHead", "VISION_FORMAT", "VLM_FORMAT", "attend_ce", "backbone_params", "load_pretrained", "load_vit",
+           "locate_loss", "near_rate", "pretrain", "read_pretrained", "save_vit", "save_vlm", "to_input"]

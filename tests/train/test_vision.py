@@ -147,3 +147,55 @@ def test_task_mean_rmse_is_the_per_task_mean_predictor():
     train = {"xy": np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 4.0]]), "task": np.array([0, 0, 1])}
     held = {"xy": np.array([[1.0, 3.0], [0.0, 1.0]]), "task": np.array([0, 1])}  # errors 3 and 3
     assert labels.task_mean_rmse(train, held) == pytest.approx(3.0)
+
+
+def test_pretrain_vlm_then_init_vision_loads_vit_and_backbone_not_the_expert(tmp_path):
+    """`pretrain_vlm` (the prompt grounded by the backbone) moves the ViT and the backbone but not the
+    action expert; `save_vlm` + `--init-vision` put exactly those two into a fresh run (the expert keeps
+    the run's own init), and a file of another model is refused before anything is written."""
+    import jax
+    from flax import nnx
+
+    from cloak_jax.model import get_config
+    from cloak_jax.train import TrainConfig
+    from cloak_jax.train.grounding import pretrain_vlm
+    from cloak_jax.train.step import init_state, make_optimizer
+    from cloak_jax.train.vision import backbone_params, load_pretrained, save_vlm
+
+    rs = np.random.default_rng(2)
+    ts = [trials.make_trial(t, trials.DATA_SEED_BASE + 7, i) for i in range(2) for t in TASKS]
+    colors, kinds = labels.vocab(ts)
+    lab = {c: labels.scene_labels(ts, c, colors, kinds, list(TASKS)) for c in ("wrist", "exterior")}
+    assert lab["wrist"]["has_container"].sum() == 6  # every task but fold names a container
+    imgs = {c: rs.integers(0, 256, (len(ts), 224, 224, 3), dtype=np.uint8) for c in ("wrist", "exterior")}
+    mc = get_config("debug")
+    prompts = [t["prompt"] for t in ts]
+    model, hist = pretrain_vlm(mc, imgs, prompts, lab, {c: v[:4] for c, v in imgs.items()}, prompts[:4],
+                               {c: {k: v[:4] for k, v in d.items()} for c, d in lab.items()}, steps=4, batch_size=4,
+                               evals=2, progress=False)
+    assert [h["step"] for h in hist] == [2, 4] and all(np.isfinite(h["loss"]) for h in hist)
+    fresh = mc.create(jax.random.key(0))  # pretrain_vlm's own init (seed 0)
+
+    def flat(m):
+        return {"/".join(map(str, k)): np.asarray(v.get_value()) for k, v in nnx.to_flat_state(nnx.state(m, nnx.Param))}
+
+    before, after = flat(fresh), flat(model)
+    moved = {k for k in after if not np.array_equal(after[k], before[k])}
+    assert any(k.startswith("img/") for k in moved) and any(k.startswith("llm/layers0") for k in moved)
+    assert not any(k.startswith(("llm/layers1", "llm/final_norm1", "action_", "time_")) for k in moved), sorted(moved)[:5]
+
+    path = save_vlm(model, tmp_path / "vlm.npz", {"model": "debug"})
+    config = TrainConfig(variant="cloak", model="debug", init_vision=str(path), seed=5)
+    graphdef, state = init_state(config, config.model_config(), make_optimizer(config))
+    run = flat(nnx.merge(graphdef, state.params))
+    g2, s2 = init_state(TrainConfig(variant="cloak", model="debug", seed=5), config.model_config(), make_optimizer(config))
+    plain = flat(nnx.merge(g2, s2.params))
+    ours = {"img/" + k for k in flat(model.img)} | {"llm/" + k for k in backbone_params(model.llm)}
+    assert any(k.startswith("llm/embedding") for k in ours) and not any(k.startswith("llm/layers1") for k in ours)
+    for k in run:
+        np.testing.assert_array_equal(run[k], after[k] if k in ours else plain[k], err_msg=k)
+    tiny = get_config("tiny").create(jax.random.key(0))
+    tiny_before = flat(tiny)
+    with pytest.raises(ValueError, match="does not fit this model's ViT"):
+        load_pretrained(tiny, path)
+    assert all(np.array_equal(v, tiny_before[k]) for k, v in flat(tiny).items())  # nothing written
