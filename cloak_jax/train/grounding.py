@@ -16,7 +16,10 @@ policy's, without the state):
                                      target's and the container's table (x, y) and classify the
                                      target's wrist patch (the backbone must read the words, find
                                      that object in its image tokens and carry where it is into the
-                                     prompt's tokens, which the action expert reads)
+                                     prompt's tokens, which the action expert reads); and a query
+                                     from that pooled output must look at the target's patch among
+                                     the backbone's wrist-token outputs (the words and the object's
+                                     tokens aligned: an easier signal that starts the reading)
 
 `pretrain_vlm` trains a `Pi05`'s ViT and backbone (the action expert is left untouched and not
 saved); `vision.save_vlm` / `vision.load_pretrained` move both into a run (`--init-vision`).
@@ -38,24 +41,31 @@ from cloak_jax.train.vision import LocateHead, attend_ce, locate_loss, near_rate
 
 
 class GroundHead(nnx.Module):
-    """pooled prompt output [b, w] -> target and container (x, y) [b, 4], and target patch logits [b, p]."""
+    """pooled prompt output [b, w] -> target and container (x, y) [b, 4], target patch logits [b, p] (a
+    classifier over patch indices), and a query over the backbone's image-token outputs (`look`)."""
 
     def __init__(self, width: int, num_patches: int, *, rngs: nnx.Rngs):
+        self.width = width
         self.xy = nnx.Sequential(nnx.Linear(width, width, rngs=rngs), nnx.gelu, nnx.Linear(width, 4, rngs=rngs))
         self.patch = nnx.Linear(width, num_patches, rngs=rngs)
+        self.query = nnx.Linear(width, width, rngs=rngs)
+
+    def look(self, pooled: Float[Array, "b w"], image_out: Float[Array, "b n w"]) -> Float[Array, "b n"]:
+        """Where the prompt's query looks among one camera's image tokens (after the backbone)."""
+        return jnp.einsum("bnw,bw->bn", image_out.astype(jnp.float32), self.query(pooled)) / np.sqrt(self.width)
 
 
-def prefix_outputs(model, obs: Observation) -> tuple[Float[Array, "b c n w"], Float[Array, "b l w"]]:
-    """(the ViT's tokens per camera in `config.cameras` order, the backbone's final outputs at the prompt's
-    tokens) of one prefix pass, as the policy runs it (masks, RoPE positions)."""
+def prefix_outputs(model, obs: Observation) -> tuple[Float[Array, "b c n w"], Float[Array, "b c n w"], Float[Array, "b l w"]]:
+    """(the ViT's tokens per camera in `config.cameras` order, the backbone's final outputs at those image
+    tokens, and at the prompt's tokens) of one prefix pass, as the policy runs it (masks, RoPE positions)."""
     cfg = model.config
     prefix = model.embed_prefix(obs)
     _, key_readable = prefix_masks(cfg, obs)
     pos0, _ = token_positions(cfg, obs)
     out, _, _ = model.llm(prefix, None, None, pos0, None, key_readable[:, None, :])
     n, c = cfg.vit.num_patches, len(cfg.cameras)
-    img = prefix[:, : c * n].reshape(prefix.shape[0], c, n, -1)
-    return img, out[:, c * n:]
+    b = prefix.shape[0]
+    return prefix[:, : c * n].reshape(b, c, n, -1), out[:, : c * n].reshape(b, c, n, -1), out[:, c * n:]
 
 
 def pooled_prompt(out: Float[Array, "b l w"], token_mask: Bool[Array, "b l"]) -> Float[Array, "b w"]:
@@ -64,17 +74,24 @@ def pooled_prompt(out: Float[Array, "b l w"], token_mask: Bool[Array, "b l"]) ->
     return jnp.sum(out.astype(jnp.float32) * m, 1) / jnp.maximum(jnp.sum(m, 1), 1.0)
 
 
-def ground_terms(ground: GroundHead, pooled: Float[Array, "b w"], xy4: Float[Array, "b 4"], has_container: Bool[Array, "b"],
-                 target_patch: Int[Array, "b"]) -> tuple[Float[Array, ""], Float[Array, ""]]:
-    """(MSE of the target's and (where there is one) the container's normalized (x, y), cross-entropy of
-    the target's wrist patch over the scenes where it is in view) from the pooled prompt."""
+def _patch_ce(logits: Float[Array, "b p"], patch: Int[Array, "b"]) -> Float[Array, ""]:
+    """Mean cross-entropy against each scene's patch, over the scenes where it is in view (>= 0)."""
+    lp = jax.nn.log_softmax(logits, -1)
+    ok = patch >= 0
+    ce = -jnp.take_along_axis(lp, jnp.maximum(patch, 0)[:, None], -1)[:, 0]
+    return jnp.sum(jnp.where(ok, ce, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+
+
+def ground_terms(ground: GroundHead, pooled: Float[Array, "b w"], wrist_out: Float[Array, "b n w"], xy4: Float[Array, "b 4"],
+                 has_container: Bool[Array, "b"], target_patch: Int[Array, "b"]) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """(MSE of the target's and (where there is one) the container's normalized (x, y), and the
+    cross-entropies of the target's wrist patch, classified and looked up among the wrist's image tokens)
+    from the pooled prompt."""
     err = (ground.xy(pooled) - xy4) ** 2
     w = jnp.concatenate([jnp.ones_like(err[:, :2]), jnp.broadcast_to(has_container[:, None], err[:, 2:].shape)], 1)
     mse = jnp.sum(err * w) / jnp.maximum(jnp.sum(w), 1.0)
-    lp = jax.nn.log_softmax(ground.patch(pooled), -1)
-    ok = target_patch >= 0
-    ce = -jnp.take_along_axis(lp, jnp.maximum(target_patch, 0)[:, None], -1)[:, 0]
-    return mse, jnp.sum(jnp.where(ok, ce, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+    ce = _patch_ce(ground.patch(pooled), target_patch) + _patch_ce(ground.look(pooled, wrist_out), target_patch)
+    return mse, ce
 
 
 def scene_observation(cfg, images: dict[str, np.ndarray], tokens: np.ndarray, token_mask: np.ndarray) -> Observation:
@@ -96,7 +113,8 @@ def pretrain_vlm(model_config, images: dict[str, np.ndarray], prompts: list[str]
     labels: {camera: `cloak_jax.sim.labels.scene_labels(..., camera, ...)`} for "wrist" and "exterior";
     held_*: unseen scenes, scored `evals` times. AdamW with cosine decay, explicit seed (init and batch
     order). Returns (model, history); history's "held_out_rmse_m" is the backbone's target (x, y) from
-    the prompt alone, "held_out_hit_rate" its wrist patch (or a neighbour), "vit_hit_rate" the ViT
+    the prompt alone, "held_out_hit_rate" its classified wrist patch (or a neighbour), "look_hit_rate"
+    the patch its prompt query looks at among the backbone's wrist tokens, "vit_hit_rate" the ViT
     head's (a perfect parse of the prompt, as `vision.pretrain`'s)."""
     import optax
     from tqdm import tqdm
@@ -135,10 +153,10 @@ def pretrain_vlm(model_config, images: dict[str, np.ndarray], prompts: list[str]
     @nnx.jit
     def step(b, opt, obs, xy4, has_c, code, ocode, wpatch, epatch):
         def loss_fn(b):
-            img, out = prefix_outputs(b[0], obs)
+            img, img_out, out = prefix_outputs(b[0], obs)
             vit = (locate_loss(b[1], img[:, wi], code, xy4[:, :2], ocode, wpatch)
                    + attend_ce(b[1], img[:, ei], ocode, epatch))
-            mse, ce = ground_terms(b[2], pooled_prompt(out, obs.token_mask), xy4, has_c, wpatch[:, 0])
+            mse, ce = ground_terms(b[2], pooled_prompt(out, obs.token_mask), img_out[:, wi], xy4, has_c, wpatch[:, 0])
             return vit + mse + ce
         loss, g = nnx.value_and_grad(loss_fn, argnums=nnx.DiffState(0, wrt))(b)
         opt.update(b, g)
@@ -146,10 +164,11 @@ def pretrain_vlm(model_config, images: dict[str, np.ndarray], prompts: list[str]
 
     @nnx.jit
     def predict(b, obs, code):
-        img, out = prefix_outputs(b[0], obs)
+        img, img_out, out = prefix_outputs(b[0], obs)
         pooled = pooled_prompt(out, obs.token_mask)
         return (b[2].xy(pooled)[:, :2], jnp.argmax(b[2].patch(pooled), -1),
-                jnp.argmax(b[1].logits(img[:, wi].astype(jnp.float32), code), -1))
+                jnp.argmax(b[1].logits(img[:, wi].astype(jnp.float32), code), -1),
+                jnp.argmax(b[2].look(pooled, img_out[:, wi]), -1))
 
     def score():
         outs = [predict(trainable, scene_observation(model_config, {c: held_images[c][i:i + 64] for c in cams},
@@ -160,7 +179,8 @@ def pretrain_vlm(model_config, images: dict[str, np.ndarray], prompts: list[str]
         rmse = float(np.sqrt(np.mean(np.sum((xy - hl["xy"]) ** 2, -1))))
         hit = near_rate(np.concatenate([np.asarray(o[1]) for o in outs]), hl["object_patch"][:, 0], model_config.vit.grid)
         vit_hit = near_rate(np.concatenate([np.asarray(o[2]) for o in outs]), hl["object_patch"][:, 0], model_config.vit.grid)
-        return rmse, hit, vit_hit
+        look_hit = near_rate(np.concatenate([np.asarray(o[3]) for o in outs]), hl["object_patch"][:, 0], model_config.vit.grid)
+        return rmse, hit, vit_hit, look_hit
 
     rs = np.random.default_rng(seed)
     xy_n = (xy_all - mu) / sd
@@ -174,11 +194,13 @@ def pretrain_vlm(model_config, images: dict[str, np.ndarray], prompts: list[str]
                     jnp.asarray(wl["has_container"][i]), jnp.asarray(wl["code"][i]), jnp.asarray(wl["object_codes"][i]),
                     jnp.asarray(wl["object_patch"][i]), jnp.asarray(el["object_patch"][i]))
         if s % max(steps // max(evals, 1), 1) == 0 or s == steps:
-            rmse, hit, vit_hit = score()
+            rmse, hit, vit_hit, look_hit = score()
             hist.append({"step": s, "loss": float(loss), "held_out_rmse_m": rmse, "held_out_hit_rate": hit,
-                         "vit_hit_rate": vit_hit})
+                         "look_hit_rate": look_hit, "vit_hit_rate": vit_hit})
             if progress:
                 tqdm.write(json.dumps(hist[-1]))
+            else:  # a call cut short keeps these in its log
+                print(json.dumps(hist[-1]), flush=True)
     return model, hist
 
 

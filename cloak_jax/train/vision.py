@@ -149,6 +149,8 @@ def pretrain(model_config, images: np.ndarray, labels: dict, held_images: np.nda
             hist.append({"step": s, "loss": float(loss), "held_out_rmse_m": rmse, "held_out_hit_rate": hit})
             if progress:
                 tqdm.write(json.dumps(hist[-1]))
+            else:  # a call cut short keeps these in its log
+                print(json.dumps(hist[-1]), flush=True)
     return vit, head, hist
 
 
