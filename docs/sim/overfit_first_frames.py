@@ -99,6 +99,8 @@ def main(argv=None) -> int:
                     "apart by the masked patches alone, even with blank images)")
     ap.add_argument("--absolute", action="store_true", help="absolute targets (default: delta actions, whose "
                     "spread at the start pose is the motion itself; absolute ones differ there by little)")
+    ap.add_argument("--init-vision", default=None, help="start from experiments/pretrain_vision.py weights "
+                    "(TrainConfig.init_vision: the ViT, and the backbone of a --backbone file)")
     a = ap.parse_args(argv)
 
     from cloak_jax.train import get_config, train
@@ -112,7 +114,7 @@ def main(argv=None) -> int:
         num_train_steps=a.steps, learning_rate=a.learning_rate, warmup_steps=min(50, a.steps - 1), decay_steps=a.steps, ema_decay=None,
         val_interval=max(a.steps // 4, 1), save_interval=a.steps,
         image_augment=a.augment, log_interval=50, progress=True, action_horizon=a.action_horizon,
-        vit_posemb=a.posemb)
+        vit_posemb=a.posemb, init_vision=a.init_vision)
     make = lambda split, n_eps: samples(a.data, n_eps, a.frames, a.blank, config.model_config().max_token_len,  # noqa: E731
                                         not a.absolute, split, a.own_prompts, a.prompt_match)
     rows = make("train", a.episodes)
