@@ -199,3 +199,32 @@ def test_pretrain_vlm_then_init_vision_loads_vit_and_backbone_not_the_expert(tmp
     with pytest.raises(ValueError, match="does not fit this model's ViT"):
         load_pretrained(tiny, path)
     assert all(np.array_equal(v, tiny_before[k]) for k, v in flat(tiny).items())  # nothing written
+
+
+def test_grounding_terms_pool_real_tokens_and_skip_missing_labels():
+    """`pooled_prompt` is the mean over real tokens only (padding ignored); `ground_terms` leaves out the
+    container's error where a scene has none and the patch terms where the object is out of view
+    (analytic: a head whose outputs are fixed)."""
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from cloak_jax.train.grounding import GroundHead, ground_terms, pooled_prompt
+
+    out = jnp.arange(2 * 3 * 2, dtype=jnp.float32).reshape(2, 3, 2)
+    mask = jnp.array([[True, True, False], [True, False, False]])
+    np.testing.assert_allclose(np.asarray(pooled_prompt(out, mask)), [[1.0, 2.0], [6.0, 7.0]])
+
+    head = GroundHead(2, 4, rngs=nnx.Rngs(0))
+    pooled = jnp.ones((2, 2))
+    pred = np.asarray(head.xy(pooled))
+    xy4 = jnp.asarray(pred + np.array([[1.0, 1.0, 2.0, 2.0], [1.0, 1.0, 9.0, 9.0]]))  # errors 1 / 2 / 9
+    wrist_out = jnp.zeros((2, 4, 2))  # the look read-out is then uniform: log 4 per scene
+    mse, ce = ground_terms(head, pooled, wrist_out, xy4, jnp.array([True, False]), jnp.array([1, -1]))
+    assert float(mse) == pytest.approx((4 * 1.0 + 2 * 4.0) / 6, rel=1e-5)  # scene 1's container (81) left out
+    lp = np.asarray(_np_log_softmax(np.asarray(head.patch(pooled))[0]))
+    assert float(ce) == pytest.approx(-lp[1] + np.log(4), rel=1e-5)  # scene 2 (out of view) left out
+
+
+def _np_log_softmax(x):
+    x = np.asarray(x, np.float64)
+    return x - x.max() - np.log(np.sum(np.exp(x - x.max())))
