@@ -37,7 +37,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from cloak_jax.model.config import Observation
 from cloak_jax.model.vla import prefix_masks, token_positions
-from cloak_jax.train.vision import LocateHead, attend_ce, locate_loss, near_rate, to_input
+from cloak_jax.train.vision import LocateHead, attend_ce, locate_loss, near_rate, patch_ce, to_input
 
 
 class GroundHead(nnx.Module):
@@ -74,14 +74,6 @@ def pooled_prompt(out: Float[Array, "b l w"], token_mask: Bool[Array, "b l"]) ->
     return jnp.sum(out.astype(jnp.float32) * m, 1) / jnp.maximum(jnp.sum(m, 1), 1.0)
 
 
-def _patch_ce(logits: Float[Array, "b p"], patch: Int[Array, "b"]) -> Float[Array, ""]:
-    """Mean cross-entropy against each scene's patch, over the scenes where it is in view (>= 0)."""
-    lp = jax.nn.log_softmax(logits, -1)
-    ok = patch >= 0
-    ce = -jnp.take_along_axis(lp, jnp.maximum(patch, 0)[:, None], -1)[:, 0]
-    return jnp.sum(jnp.where(ok, ce, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
-
-
 def ground_terms(ground: GroundHead, pooled: Float[Array, "b w"], wrist_out: Float[Array, "b n w"], xy4: Float[Array, "b 4"],
                  has_container: Bool[Array, "b"], target_patch: Int[Array, "b"]) -> tuple[Float[Array, ""], Float[Array, ""]]:
     """(MSE of the target's and (where there is one) the container's normalized (x, y), and the
@@ -90,7 +82,7 @@ def ground_terms(ground: GroundHead, pooled: Float[Array, "b w"], wrist_out: Flo
     err = (ground.xy(pooled) - xy4) ** 2
     w = jnp.concatenate([jnp.ones_like(err[:, :2]), jnp.broadcast_to(has_container[:, None], err[:, 2:].shape)], 1)
     mse = jnp.sum(err * w) / jnp.maximum(jnp.sum(w), 1.0)
-    ce = _patch_ce(ground.patch(pooled), target_patch) + _patch_ce(ground.look(pooled, wrist_out), target_patch)
+    ce = patch_ce(ground.patch(pooled), target_patch) + patch_ce(ground.look(pooled, wrist_out), target_patch)
     return mse, ce
 
 

@@ -54,9 +54,14 @@ class LocateHead(nnx.Module):
 def attend_ce(head: LocateHead, tok: Float[Array, "b p w"], object_codes: Float[Array, "b m c"],
               object_patch: Int[Array, "b m"]) -> Float[Array, ""]:
     """The mean cross-entropy of every present object's attention against its patch (-1: absent)."""
-    lp = jax.nn.log_softmax(head.logits(tok, object_codes), -1)  # [b, m, p]
-    ok = object_patch >= 0
-    ce = -jnp.take_along_axis(lp, jnp.maximum(object_patch, 0)[..., None], -1)[..., 0]
+    return patch_ce(head.logits(tok, object_codes), object_patch)
+
+
+def patch_ce(logits: Float[Array, "*b p"], patch: Int[Array, "*b"]) -> Float[Array, ""]:
+    """Mean cross-entropy of patch logits against each row's patch, over the rows where it is known (>= 0)."""
+    lp = jax.nn.log_softmax(logits, -1)
+    ok = patch >= 0
+    ce = -jnp.take_along_axis(lp, jnp.maximum(patch, 0)[..., None], -1)[..., 0]
     return jnp.sum(jnp.where(ok, ce, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
 
 
@@ -247,4 +252,4 @@ def load_pretrained(model: nnx.Module, path: str | Path) -> dict:
 
 
 __all__ = ["LocateHead", "VISION_FORMAT", "VLM_FORMAT", "attend_ce", "backbone_params", "load_pretrained", "load_vit",
-           "locate_loss", "near_rate", "pretrain", "read_pretrained", "save_vit", "save_vlm", "to_input"]
+           "locate_loss", "near_rate", "patch_ce", "pretrain", "read_pretrained", "save_vit", "save_vlm", "to_input"]
